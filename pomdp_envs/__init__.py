@@ -1,0 +1,48 @@
+"""Partially observable MuJoCo, dm_control and Gymnasium-Robotics tasks.
+
+``import pomdp_envs`` registers the ``pomdp_envs/`` ids with Gymnasium::
+
+    env = gymnasium.make("pomdp_envs/Hopper-D2-v0")
+    env = gymnasium.make("pomdp_envs/Hopper-v0", mask="drop:5,6", noise_std=0.1)
+    mask = env.get_wrapper_attr("observation_mask")   # mask.apply(full_states)
+"""
+
+from pomdp_envs.corruptions import ObservationCorruption
+from pomdp_envs.layouts import ObservationLayout
+from pomdp_envs.masks import PRESETS, ObservationMask
+from pomdp_envs.registry import env_id, register_envs, registered_ids
+from pomdp_envs.tasks import BASE_TASKS, make_base_env, make_pomdp_env
+from pomdp_envs.wrappers import CorruptObservation, MaskObservation
+
+__all__ = [
+    "BASE_TASKS",
+    "PRESETS",
+    "CorruptObservation",
+    "MaskObservation",
+    "ObservationCorruption",
+    "ObservationLayout",
+    "ObservationMask",
+    "env_id",
+    "get_mask",
+    "make_base_env",
+    "make_pomdp_env",
+    "register_envs",
+    "registered_ids",
+]
+
+__version__ = "0.1.0"
+
+
+def get_mask(env_id: str, **kwargs) -> ObservationMask:
+    """The mask of a registered id (with the same kwargs as ``gym.make``), for
+    masking recorded full-state data offline."""
+    import gymnasium as gym
+
+    env = gym.make(env_id, disable_env_checker=True, **kwargs)
+    try:
+        return env.get_wrapper_attr("observation_mask")
+    finally:
+        env.close()
+
+
+register_envs()

@@ -1,0 +1,44 @@
+"""Registers every ``pomdp_envs/`` id with Gymnasium.
+
+For each base task: one id per preset (``pomdp_envs/Hopper-D2-v0``) and one
+configurable id (``pomdp_envs/Hopper-v0``, full observation unless ``mask=`` is
+given).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from pomdp_envs.masks import PRESETS
+from pomdp_envs.tasks import BASE_TASKS
+
+NAMESPACE = "pomdp_envs"
+ENTRY_POINT = "pomdp_envs.tasks:make_pomdp_env"
+VERSION = 0
+
+
+def env_id(task: str, preset: str | None = None) -> str:
+    """The id of a base task with a preset mask, or its configurable id."""
+    middle = f"{task}-{preset}" if preset else task
+    return f"{NAMESPACE}/{middle}-v{VERSION}"
+
+
+def registered_ids() -> list[tuple[str, str, str]]:
+    """``(id, base task, mask)`` for every id this package registers."""
+    rows = []
+    for name in BASE_TASKS:
+        rows.extend((env_id(name, preset), name, preset) for preset in PRESETS)
+        rows.append((env_id(name), name, "F (configurable)"))
+    return rows
+
+
+def register_envs() -> None:
+    for name, task in BASE_TASKS.items():
+        for preset in [*PRESETS, None]:
+            kwargs = {"task": name} if preset is None else {"task": name, "mask": preset}
+            gym.register(
+                id=env_id(name, preset),
+                entry_point=ENTRY_POINT,
+                kwargs=kwargs,
+                max_episode_steps=task.max_episode_steps,
+            )
