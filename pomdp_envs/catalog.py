@@ -17,6 +17,7 @@ class CatalogRow:
     mask: str
     kept: int | None  # None when the family's extra is not installed
     total: int | None
+    dropped: tuple[str, ...] = ()  # names of the dropped dims, e.g. qvel[0]
 
 
 def catalog() -> list[CatalogRow]:
@@ -31,10 +32,32 @@ def catalog() -> list[CatalogRow]:
     rows = []
     for env_id, name, mask in registered_ids():
         layout = layouts[name]
-        preset = mask.split()[0]
-        kept = len(ObservationMask.resolve(preset, layout).kept) if layout else None
-        rows.append(CatalogRow(env_id, BASE_TASKS[name].family, name, mask, kept, layout and layout.size))
+        if layout is None:
+            rows.append(CatalogRow(env_id, BASE_TASKS[name].family, name, mask, None, None))
+            continue
+        resolved = ObservationMask.resolve(mask.split()[0], layout)
+        names = layout.dim_names()
+        dropped = tuple(names[i] for i in resolved.dropped)
+        rows.append(CatalogRow(env_id, BASE_TASKS[name].family, name, mask, len(resolved.kept), layout.size, dropped))
     return rows
+
+
+def format_markdown(rows: list[CatalogRow]) -> str:
+    """One line per base task, for the README."""
+    by_task: dict[str, dict[str, CatalogRow]] = {}
+    for row in rows:
+        by_task.setdefault(row.task, {})[row.mask] = row
+    lines = [
+        "| base task | family | source | dims | kept by P | kept by V | D2 drops |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task, masks in by_task.items():
+        full = masks["F"]
+        lines.append(
+            f"| {task} | {full.family} | {BASE_TASKS[task].source} | {full.total} | {masks['P'].kept} | "
+            f"{masks['V'].kept} | {', '.join(masks['D2'].dropped)} |"
+        )
+    return "\n".join(lines)
 
 
 def format_catalog(rows: list[CatalogRow]) -> str:

@@ -45,6 +45,14 @@ class ObservationLayout:
                 return indices
         raise KeyError(name)
 
+    def dim_names(self) -> list[str]:
+        """``group[offset]`` for every dim, e.g. ``qvel[0]``."""
+        names = [""] * self.size
+        for group, indices in self.groups:
+            for offset, index in enumerate(indices):
+                names[index] = f"{group}[{offset}]"
+        return names
+
     @property
     def root_linear_velocity(self) -> tuple[int, ...]:
         """The first two velocity dims: the root's two linear velocities.

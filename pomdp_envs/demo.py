@@ -1,0 +1,87 @@
+"""A short seeded rollout on a masked task: what the agent sees against the full state.
+
+    python -m pomdp_envs.demo --env pomdp_envs/Hopper-D2-v0 --steps 5
+    python -m pomdp_envs.demo --env pomdp_envs/cheetah-run-v0 --mask random:4 --noise-std 0.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless: keeps dm_control from probing for a display
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+import pomdp_envs  # noqa: E402
+
+MAX_COLUMNS = 14
+
+
+def _flat(observation, key):
+    return np.asarray(observation[key] if key else observation)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="pomdp_envs/Hopper-D2-v0", help="an id that python -m pomdp_envs lists")
+    parser.add_argument("--mask", help="override the id's mask: a preset, keep:…, drop:… or random:K")
+    parser.add_argument("--noise-std", type=float, default=0.0)
+    parser.add_argument("--dropout-prob", type=float, default=0.0)
+    parser.add_argument("--flicker-prob", type=float, default=0.0)
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    kwargs = {k: v for k, v in {"mask": args.mask, "noise_std": args.noise_std, "dropout_prob": args.dropout_prob,
+                                "flicker_prob": args.flicker_prob}.items() if v}
+    env = gym.make(args.env, **kwargs)
+    task = env.spec.kwargs["task"]
+    full_env = gym.make(pomdp_envs.env_id(task, "F"))
+    mask: pomdp_envs.ObservationMask = env.get_wrapper_attr("observation_mask")
+    _, layout = pomdp_envs.make_base_env(task)
+    names = layout.dim_names()
+    corruption = kwargs.copy()
+    corruption.pop("mask", None)
+
+    print(f"{args.env}: base task {task}, mask {mask.spec!r}, the agent sees {len(mask.kept)} of {mask.size} dims"
+          + (f" of obs[{mask.key!r}]" if mask.key else ""))
+    print("dropped: " + (", ".join(f"{i} ({names[i]})" for i in mask.dropped) or "nothing"))
+    if corruption:
+        print("corruption: " + ", ".join(f"{k}={v}" for k, v in corruption.items()))
+    shown = sorted(set(range(min(mask.size, MAX_COLUMNS))) | set(mask.dropped[:MAX_COLUMNS]))
+    more = " …" if mask.size > MAX_COLUMNS else ""
+    print("\ndim        " + " ".join(f"{i:>7d}" for i in shown) + more)
+
+    env.action_space.seed(args.seed)
+    seen, _ = env.reset(seed=args.seed)
+    full, _ = full_env.reset(seed=args.seed)
+    full_states, observations = [full], [seen]
+    for step in range(args.steps + 1):
+        full_row = _flat(full, mask.key)
+        seen_by_dim = dict(zip(mask.kept, _flat(seen, mask.key), strict=True))
+        print(f"t={step:<3d} full  " + " ".join(f"{full_row[i]:7.3f}" for i in shown) + more)
+        print("      seen  " + " ".join(f"{seen_by_dim[i]:7.3f}" if i in seen_by_dim else "      ·" for i in shown))
+        if step == args.steps:
+            break
+        action = env.action_space.sample()
+        seen, _, terminated, truncated, _ = env.step(action)
+        full, *_ = full_env.step(action)
+        full_states.append(full)
+        observations.append(seen)
+        if terminated or truncated:
+            print("episode ended")
+            break
+
+    if not corruption:
+        offline = [mask.apply(state) for state in full_states]
+        same = all(np.array_equal(_flat(a, mask.key), _flat(b, mask.key)) for a, b in zip(offline, observations,
+                                                                                          strict=True))
+        print(f"\nmask.apply(full states) equals what the agent saw: {same}")
+    env.close()
+    full_env.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless machines: no display for dm_control to probe
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import pomdp_envs  # noqa: E402
+
+ALL_IDS = [row[0] for row in pomdp_envs.registered_ids()]
+BASE_TASKS = list(pomdp_envs.BASE_TASKS)
+
+
+def rollout(env: gym.Env, seed: int, n_steps: int, action_seed: int = 0) -> list:
+    """Observations of a seeded rollout with seeded random actions, resetting on episode end."""
+    env.action_space.seed(action_seed)
+    obs, _ = env.reset(seed=seed)
+    observations = [obs]
+    for _ in range(n_steps):
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        observations.append(obs)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            observations.append(obs)
+    return observations
+
+
+def stack(observations: list):
+    """Stack a list of observations (arrays or dicts of arrays) along a new first axis."""
+    if isinstance(observations[0], dict):
+        return {key: np.stack([o[key] for o in observations]) for key in observations[0]}
+    return np.stack(observations)
+
+
+@pytest.fixture
+def make():
+    """gym.make that closes what it made at the end of the test."""
+    made = []
+
+    def _make(env_id, **kwargs):
+        env = gym.make(env_id, **kwargs)
+        made.append(env)
+        return env
+
+    yield _make
+    for env in made:
+        env.close()
