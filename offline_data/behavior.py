@@ -1,0 +1,141 @@
+"""Behaviour policies: SB3 SAC on the full-state base env, as D4RL did.
+
+Training writes, every ``checkpoint_every`` env steps, the actor's weights
+(safetensors, a few hundred kB: what collection ships) with their deterministic
+evaluation return, and a resumable training state (weights, optimizer states,
+replay buffer) that never needs unpickling.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file as load_numpy
+from safetensors.numpy import save_file as save_numpy
+from safetensors.torch import load_file, save_file
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.sac.policies import SACPolicy
+
+import pomdp_envs
+from offline_data.references import normalized_score
+from offline_data.safe_io import atomic_path, write_json
+from offline_data.torch_state import flatten_state, unflatten_state
+
+#: SAC's SB3 defaults, with the 10k random warm-up steps RL Zoo uses on MuJoCo.
+SAC_KWARGS = {"learning_starts": 10_000, "buffer_size": 1_000_000, "batch_size": 256}
+EVAL_EPISODES = 10
+_BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def source_env_id(task: str) -> str:
+    """The Gymnasium id of a base task's full-state env (e.g. Hopper-v5)."""
+    return pomdp_envs.BASE_TASKS[task].source
+
+
+@dataclass(frozen=True)
+class CheckpointRecord:
+    steps: int
+    file: str
+    return_mean: float
+    return_std: float
+    n_episodes: int
+    normalized: float
+    seed: int
+    command: str
+
+
+def make_sac(task: str, seed: int) -> SAC:
+    env = make_vec_env(source_env_id(task), n_envs=1, seed=seed)
+    return SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **SAC_KWARGS)
+
+
+def save_actor(model: SAC, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        save_file({k: v.contiguous() for k, v in model.actor.state_dict().items()}, str(tmp))
+
+
+def load_actor(path: str | Path, observation_space, action_space) -> torch.nn.Module:
+    """An SB3 SAC actor with the saved weights, ready for batched inference."""
+    policy = SACPolicy(observation_space, action_space, lr_schedule=lambda _: 0.0)
+    policy.actor.load_state_dict(load_file(str(path)))
+    policy.actor.eval()
+    return policy.actor
+
+
+def save_training_state(model: SAC, directory: Path) -> None:
+    """Everything needed to resume: weights, optimizers, replay buffer, counters."""
+    structure, tensors = flatten_state(model.get_parameters())
+    buffer = model.replay_buffer
+    size = buffer.buffer_size if buffer.full else buffer.pos
+    with atomic_path(directory) as tmp:
+        tmp.mkdir()
+        save_file(tensors, str(tmp / "parameters.safetensors"))
+        save_numpy({name: np.ascontiguousarray(getattr(buffer, name)[:size]) for name in _BUFFER_FIELDS},
+                   str(tmp / "replay_buffer.safetensors"))
+        counters = {"num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
+                    "episode_num": model._episode_num, "buffer_pos": buffer.pos, "buffer_full": buffer.full}
+        (tmp / "state.json").write_text(json.dumps({"parameters": structure, "counters": counters}))
+
+
+def load_training_state(model: SAC, directory: Path) -> None:
+    state = json.loads((directory / "state.json").read_text())
+    model.set_parameters(unflatten_state(state["parameters"], load_file(str(directory / "parameters.safetensors"))),
+                         exact_match=True, device="cpu")
+    arrays = load_numpy(str(directory / "replay_buffer.safetensors"))
+    buffer, counters = model.replay_buffer, state["counters"]
+    for name in _BUFFER_FIELDS:
+        getattr(buffer, name)[: len(arrays[name])] = arrays[name]
+    buffer.pos, buffer.full = counters["buffer_pos"], counters["buffer_full"]
+    model.num_timesteps = counters["num_timesteps"]
+    model._n_updates = counters["n_updates"]
+    model._episode_num = counters["episode_num"]
+
+
+class CheckpointCallback(BaseCallback):
+    """Every ``every`` env steps: evaluate, save the actor, record it in the
+    manifest, and save the training state."""
+
+    def __init__(self, task: str, run_dir: Path, every: int, seed: int, eval_seed: int = 10_000):
+        super().__init__()
+        self.task, self.run_dir, self.every, self.seed = task, run_dir, every, seed
+        self.eval_env = make_vec_env(source_env_id(task), n_envs=EVAL_EPISODES, seed=eval_seed)
+        self.manifest_path = run_dir / "manifest.json"
+        self.records = read_manifest(self.manifest_path)
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.every == 0:
+            self.checkpoint()
+        return True
+
+    def checkpoint(self) -> CheckpointRecord:
+        returns, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=EVAL_EPISODES,
+                                     deterministic=True, return_episode_rewards=True)
+        steps = self.num_timesteps
+        actor_file = f"actors/step_{steps:09d}.safetensors"
+        save_actor(self.model, self.run_dir / actor_file)
+        record = CheckpointRecord(
+            steps=steps, file=actor_file, return_mean=float(np.mean(returns)), return_std=float(np.std(returns)),
+            n_episodes=len(returns), normalized=normalized_score(self.task, float(np.mean(returns))),
+            seed=self.seed, command=" ".join(["python", *sys.argv]),
+        )
+        self.records = [r for r in self.records if r.steps != steps] + [record]
+        write_json(self.manifest_path, [asdict(r) for r in self.records])
+        self.logger.record("eval/return_mean", record.return_mean)
+        self.logger.record("eval/normalized", record.normalized)
+        self.logger.dump(steps)
+        save_training_state(self.model, self.run_dir / "resume")
+        return record
+
+
+def read_manifest(path: Path) -> list[CheckpointRecord]:
+    if not path.exists():
+        return []
+    return [CheckpointRecord(**row) for row in json.loads(path.read_text())]

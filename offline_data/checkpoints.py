@@ -1,0 +1,55 @@
+"""The shipped behaviour checkpoints and how they are chosen (D4RL's recipe).
+
+- expert: the last checkpoint of the run;
+- medium: the first checkpoint whose deterministic return reaches a third of the expert's;
+- medium-replay: every checkpoint from the start of training up to medium.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from offline_data.behavior import CheckpointRecord
+from offline_data.safe_io import write_json
+
+SHIPPED_DIR = Path(__file__).parent / "checkpoints"
+MANIFEST = SHIPPED_DIR / "manifest.json"
+MEDIUM_FRACTION = 1 / 3
+
+
+def select_checkpoints(records: list[CheckpointRecord]) -> dict:
+    if not records:
+        raise ValueError("the run has no checkpoints yet")
+    records = sorted(records, key=lambda r: r.steps)
+    expert = records[-1]
+    medium = next(r for r in records if r.return_mean >= MEDIUM_FRACTION * expert.return_mean)
+    return {"expert": expert, "medium": medium, "medium_replay": [r for r in records if r.steps <= medium.steps]}
+
+
+def shipped_manifest() -> dict:
+    return json.loads(MANIFEST.read_text()) if MANIFEST.exists() else {}
+
+
+def update_shipped_manifest(task: str, chosen: dict) -> None:
+    manifest = shipped_manifest()
+
+    def shipped(record: CheckpointRecord) -> dict:
+        return {**asdict(record), "file": f"{task}/{Path(record.file).name}"}
+
+    manifest[task] = {
+        "medium": shipped(chosen["medium"]),
+        "expert": shipped(chosen["expert"]),
+        "medium_replay": [shipped(r) for r in chosen["medium_replay"]],
+    }
+    write_json(MANIFEST, manifest)
+
+
+def checkpoint_path(task: str, kind: str) -> Path:
+    """The actor file of a shipped ``medium`` or ``expert`` checkpoint."""
+    try:
+        entry = shipped_manifest()[task][kind]
+    except KeyError:
+        raise ValueError(f"no shipped {kind!r} checkpoint for {task!r}; see {MANIFEST}") from None
+    return SHIPPED_DIR / entry["file"]

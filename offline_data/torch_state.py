@@ -1,0 +1,42 @@
+"""Nested state dicts (model and optimizer states) to safetensors plus JSON, and back.
+
+Tensors go to safetensors; the structure and plain values go to JSON, so
+loading never unpickles.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+
+def flatten_state(obj: Any, prefix: str = "") -> tuple[Any, dict[str, torch.Tensor]]:
+    """Split ``obj`` into a JSON-ready structure and a flat ``{name: tensor}`` dict."""
+    tensors: dict[str, torch.Tensor] = {}
+
+    def encode(value, name):
+        if isinstance(value, torch.Tensor):
+            tensors[name] = value.detach().cpu().contiguous()
+            return {"tensor": name}
+        if isinstance(value, dict):
+            return {"dict": [[key, encode(item, f"{name}.{key}")] for key, item in value.items()]}
+        if isinstance(value, (list, tuple)):
+            return {"list": [encode(item, f"{name}.{i}") for i, item in enumerate(value)], "tuple": isinstance(value, tuple)}
+        if value is None or isinstance(value, (bool, int, float, str)):
+            return {"value": value}
+        raise TypeError(f"cannot store {type(value).__name__} at {name!r} without pickling")
+
+    return encode(obj, prefix), tensors
+
+
+def unflatten_state(structure: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    """Inverse of :func:`flatten_state`."""
+    if "tensor" in structure:
+        return tensors[structure["tensor"]]
+    if "dict" in structure:
+        return {key: unflatten_state(item, tensors) for key, item in structure["dict"]}
+    if "list" in structure:
+        items = [unflatten_state(item, tensors) for item in structure["list"]]
+        return tuple(items) if structure["tuple"] else items
+    return structure["value"]

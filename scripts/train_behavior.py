@@ -1,0 +1,81 @@
+"""Train SB3 SAC behaviour policies on full-state base envs, and export the
+checkpoints that datasets are collected from.
+
+    python scripts/train_behavior.py train --task Hopper --total-steps 1000000
+    python scripts/train_behavior.py train --task Hopper --total-steps 1000000 --resume
+    python scripts/train_behavior.py export --task Hopper
+
+``train`` writes actors, manifest.json and a resumable state under
+runs/behavior/<task>/; ``export`` copies the medium, expert and medium-replay
+checkpoints into offline_data/checkpoints/ and updates its manifest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from stable_baselines3.common.logger import configure
+
+from offline_data.behavior import CheckpointCallback, load_training_state, make_sac, read_manifest
+from offline_data.checkpoints import SHIPPED_DIR, select_checkpoints, update_shipped_manifest
+
+
+def train(args) -> None:
+    torch.set_num_threads(args.threads)
+    run_dir = Path(args.out) / args.task
+    resume_dir = run_dir / "resume"
+    if run_dir.exists() and not args.resume and read_manifest(run_dir / "manifest.json"):
+        raise SystemExit(f"{run_dir} already holds a run: pass --resume to continue it, or remove it")
+    model = make_sac(args.task, args.seed)
+    if args.resume and (resume_dir / "state.json").exists():
+        load_training_state(model, resume_dir)
+        print(f"resumed {args.task} at {model.num_timesteps} steps")
+    model.set_logger(configure(str(run_dir / "logs"), ["csv", "tensorboard"] if args.tensorboard else ["csv"]))
+    callback = CheckpointCallback(args.task, run_dir, every=args.checkpoint_every, seed=args.seed)
+    remaining = args.total_steps - model.num_timesteps
+    if remaining > 0:
+        model.learn(remaining, callback=callback, reset_num_timesteps=False, progress_bar=not args.no_progress)
+
+
+def export(args) -> None:
+    run_dir = Path(args.out) / args.task
+    records = read_manifest(run_dir / "manifest.json")
+    chosen = select_checkpoints(records)
+    dest = SHIPPED_DIR / args.task
+    dest.mkdir(parents=True, exist_ok=True)
+    for record in chosen["medium_replay"] + [chosen["expert"]]:
+        shutil.copyfile(run_dir / record.file, dest / Path(record.file).name)
+    update_shipped_manifest(args.task, chosen)
+    print(f"exported {args.task}: medium at {chosen['medium'].steps} steps "
+          f"({chosen['medium'].return_mean:.0f}), expert at {chosen['expert'].steps} "
+          f"({chosen['expert'].return_mean:.0f}), {len(chosen['medium_replay'])} medium-replay checkpoints")
+    for name in ("medium", "expert"):
+        print(f"  {name}: {asdict(chosen[name])}")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("--task", required=True, help="a pomdp_envs base task: Hopper, Walker2d, HalfCheetah, ...")
+    t.add_argument("--total-steps", type=int, default=1_000_000)
+    t.add_argument("--checkpoint-every", type=int, default=20_000)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=1, help="torch threads (run two envs at once with 1 each)")
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--tensorboard", action="store_true")
+    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--out", default="runs/behavior")
+    e = sub.add_parser("export")
+    e.add_argument("--task", required=True)
+    e.add_argument("--out", default="runs/behavior")
+    args = parser.parse_args(argv)
+    {"train": train, "export": export}[args.command](args)
+
+
+if __name__ == "__main__":
+    main()
