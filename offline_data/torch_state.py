@@ -22,7 +22,8 @@ def flatten_state(obj: Any, prefix: str = "") -> tuple[Any, dict[str, torch.Tens
         if isinstance(value, dict):
             return {"dict": [[key, encode(item, f"{name}.{key}")] for key, item in value.items()]}
         if isinstance(value, (list, tuple)):
-            return {"list": [encode(item, f"{name}.{i}") for i, item in enumerate(value)], "tuple": isinstance(value, tuple)}
+            items = [encode(item, f"{name}.{i}") for i, item in enumerate(value)]
+            return {"list": items, "tuple": isinstance(value, tuple)}
         if value is None or isinstance(value, (bool, int, float, str)):
             return {"value": value}
         raise TypeError(f"cannot store {type(value).__name__} at {name!r} without pickling")
