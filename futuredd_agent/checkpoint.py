@@ -1,0 +1,80 @@
+"""Agent files: safetensors for tensors, JSON for everything else; loading never unpickles.
+
+A saved agent is a directory holding ``weights.safetensors`` and ``agent.json``;
+a training checkpoint adds ``trainer.safetensors`` (optimizer, RNG) and
+``trainer.json``. Directories are written beside the target and renamed over it.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+WEIGHTS, AGENT_JSON = "weights.safetensors", "agent.json"
+TRAINER_WEIGHTS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
+FORMAT_VERSION = 1
+
+
+def box_to_dict(space: gym.spaces.Box) -> dict[str, Any]:
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"FutureDD needs flat Box observation and action spaces; got {space}")
+    return {"low": space.low.tolist(), "high": space.high.tolist(), "dtype": str(space.dtype)}
+
+
+def box_from_dict(data: dict[str, Any]) -> gym.spaces.Box:
+    return gym.spaces.Box(np.asarray(data["low"]), np.asarray(data["high"]), dtype=np.dtype(data["dtype"]))
+
+
+def same_box(a: gym.spaces.Box, b: gym.spaces.Box) -> bool:
+    return a.shape == b.shape and np.array_equal(a.low, b.low) and np.array_equal(a.high, b.high)
+
+
+def versions() -> dict[str, str]:
+    from futuredd_agent import __version__
+
+    return {"futuredd_agent": __version__, "torch": torch.__version__, "numpy": np.__version__,
+            "gymnasium": gym.__version__, "python": platform.python_version()}
+
+
+def write_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(path))
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise FileNotFoundError(f"missing {path.name} in {path.parent}: not a saved FutureDD agent")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is corrupt: not valid JSON ({err})") from err
+
+
+def read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise FileNotFoundError(f"missing {path.name} in {path.parent}: not a saved FutureDD agent")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise ValueError(f"{path} is corrupt: cannot read safetensors ({err})") from err
+
+
+def load_state_strict(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str, source: Path) -> None:
+    """Load ``prefix``-ed tensors into ``module``, with a clear error on any mismatch."""
+    state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+    expected = module.state_dict()
+    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+    wrong = [k for k in expected.keys() & state.keys() if expected[k].shape != state[k].shape]
+    if missing or unexpected or wrong:
+        raise ValueError(
+            f"{source} does not match the model its config describes: missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}, wrong shapes {wrong[:5]}"
+        )
+    module.load_state_dict(state)

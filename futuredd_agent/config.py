@@ -1,0 +1,141 @@
+"""FutureDD's configuration, its presets and its variants: one source of truth.
+
+Decision Diffuser and FutureDD w/oR are not separate classes: they are
+``FutureDDConfig`` values (``VARIANTS``) of the one model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class FutureDDConfig:
+    # Window: H rows, the first ``history`` of them in-painted (the current step is row history-1).
+    horizon: int = 16
+    history: int = 4
+    # Future encoder q(z_t | o, a over t+future_offset .. t+future_offset+future_length-1).
+    latent_dim: int = 8  # 0 = Decision Diffuser: no encoder, no prior
+    future_offset: int = 1
+    future_length: int = 8
+    prior_condition: str = "obs_return"  # or "obs" (FutureDD w/oR)
+    encoder_embed: int = 32
+    encoder_layers: int = 1
+    encoder_heads: int = 2
+    encoder_dropout: float = 0.1
+    prior_hidden: int = 128
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    beta: float = 0.1  # weight of KL(q || N(0, I))
+    detach_latent: bool = False  # stop L_diff and L_inv gradients at z
+    # Diffusion over s = (o, z), temporal U-Net with classifier-free return guidance.
+    diffusion_steps: int = 20
+    unet_dim: int = 32
+    unet_mults: tuple[int, ...] = (1, 2, 4)
+    condition_dropout: float = 0.25
+    guidance_weight: float = 1.2
+    target_return: float = 0.9  # in units of returns_scale
+    temperature: float = 0.5  # alpha: scales the std of x_K and of every step's noise
+    clip_denoised: bool = True  # clip predicted x_0's observation part to the normalizer's [-1, 1]
+    sampler: str = "ddpm"  # or "ddim"
+    ddim_steps: int = 10
+    # Returns: discounted return-to-go from each step, divided by returns_scale.
+    discount: float = 0.99
+    returns_scale: float = 400.0
+    termination_penalty: float = -100.0
+    # Inverse dynamics f(s_t, s_{t+1}).
+    inverse_hidden: int = 256
+    # Losses: L_future + lambda_diff * L_diff + lambda_inv * L_inv.
+    lambda_diff: float = 1.0
+    lambda_inv: float = 1.0
+    # Optimization.
+    batch_size: int = 64
+    learning_rate: float = 2e-4
+    grad_clip: float = 1.0
+    ema_decay: float = 0.995
+    ema_every: int = 10
+    ema_start: int = 500
+    checkpoint_every: int = 1000
+
+    def __post_init__(self):
+        problems = []
+        if self.horizon < 2 or not 1 <= self.history < self.horizon:
+            problems.append(f"need 1 <= history < horizon (history={self.history}, horizon={self.horizon})")
+        if self.horizon % 2 ** (len(self.unet_mults) - 1):
+            problems.append(f"horizon {self.horizon} must be divisible by 2**(len(unet_mults)-1) "
+                            f"= {2 ** (len(self.unet_mults) - 1)} for the U-Net's down-sampling")
+        if self.unet_dim % 8:
+            problems.append(f"unet_dim {self.unet_dim} must be a multiple of 8 (GroupNorm(8))")
+        if self.latent_dim < 0 or self.future_offset < 1 or self.future_length < 1:
+            problems.append("need latent_dim >= 0, future_offset >= 1, future_length >= 1")
+        if self.prior_condition not in ("obs_return", "obs"):
+            problems.append(f"prior_condition must be 'obs_return' or 'obs', not {self.prior_condition!r}")
+        if self.sampler not in ("ddpm", "ddim"):
+            problems.append(f"sampler must be 'ddpm' or 'ddim', not {self.sampler!r}")
+        if not 1 <= self.ddim_steps <= self.diffusion_steps:
+            problems.append(f"need 1 <= ddim_steps <= diffusion_steps ({self.diffusion_steps})")
+        if not 0.0 <= self.condition_dropout < 1.0:
+            problems.append(f"condition_dropout must be in [0, 1), not {self.condition_dropout}")
+        if self.encoder_embed % self.encoder_heads:
+            problems.append(f"encoder_embed {self.encoder_embed} must be divisible by encoder_heads")
+        if self.batch_size < 1 or self.learning_rate <= 0 or self.returns_scale <= 0 or self.checkpoint_every < 1:
+            problems.append("batch_size, learning_rate, returns_scale and checkpoint_every must be positive")
+        if problems:
+            raise ValueError("invalid FutureDD config: " + "; ".join(problems))
+
+    @property
+    def uses_latent(self) -> bool:
+        return self.latent_dim > 0
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["unet_mults"] = list(self.unet_mults)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FutureDDConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown FutureDD config keys {sorted(unknown)}")
+        data = dict(data)
+        if "unet_mults" in data:
+            data["unet_mults"] = tuple(data["unet_mults"])
+        return cls(**data)
+
+
+#: ``paper``: Decision Diffuser's released defaults (REFERENCE.md) plus PDT's encoder.
+#: ``cpu``: small enough to train on one dataset in minutes on 2 cores (tuned by measurement).
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": dict(
+        horizon=100, history=20, diffusion_steps=200, unet_dim=128, unet_mults=(1, 4, 8),
+        latent_dim=16, future_length=20, encoder_embed=512, encoder_layers=4, encoder_heads=4,
+        batch_size=32, learning_rate=2e-4, ema_decay=0.995, ema_every=10, ema_start=2000,
+        ddim_steps=20, checkpoint_every=10_000,
+    ),
+    "cpu": dict(),
+}
+
+#: The paper's three methods, as overrides of a preset.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "futuredd": {},
+    "dd": {"latent_dim": 0},
+    "futuredd_wor": {"prior_condition": "obs"},
+}
+
+
+def make_config(preset: str | FutureDDConfig = "cpu", variant: str = "futuredd", **overrides) -> FutureDDConfig:
+    """A preset, then a variant, then explicit overrides."""
+    if isinstance(preset, FutureDDConfig):
+        base = preset
+    elif preset in PRESETS:
+        base = FutureDDConfig(**PRESETS[preset])
+    else:
+        raise ValueError(f"unknown preset {preset!r}; valid presets are {sorted(PRESETS)}")
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; valid variants are {sorted(VARIANTS)}")
+    unknown = set(overrides) - {f.name for f in fields(FutureDDConfig)}
+    if unknown:
+        raise ValueError(f"unknown FutureDD config keys {sorted(unknown)}")
+    return replace(base, **{**VARIANTS[variant], **overrides})

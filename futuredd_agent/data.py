@@ -1,0 +1,182 @@
+"""Episodes, normalization and training windows.
+
+A window is H consecutive rows of one episode starting at t0; its first
+``history`` rows are in-painted and row history-1 is the current step. Rows
+past the episode's last observation, and future tokens past it, are padding:
+zeros, masked out of every loss, never another episode's data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from futuredd_agent.config import FutureDDConfig
+
+
+@dataclass(frozen=True)
+class Episodes:
+    """Masked episodes: observations (N_i + 1, obs_dim), actions (N_i, act_dim), rewards (N_i,)."""
+
+    observations: list[np.ndarray]
+    actions: list[np.ndarray]
+    rewards: list[np.ndarray]
+    terminated: list[bool]
+
+    def __post_init__(self):
+        if not self.observations:
+            raise ValueError("the dataset has no episodes")
+        obs_dim, act_dim = self.observations[0].shape[-1], self.actions[0].shape[-1]
+        for i, (o, a, r) in enumerate(zip(self.observations, self.actions, self.rewards, strict=True)):
+            n = len(a)
+            if o.shape != (n + 1, obs_dim) or a.shape != (n, act_dim) or r.shape != (n,):
+                raise ValueError(
+                    f"episode {i}: expected observations ({n + 1}, {obs_dim}), actions ({n}, {act_dim}) and "
+                    f"rewards ({n},); got {o.shape}, {a.shape}, {r.shape}"
+                )
+            for name, array in (("observations", o), ("actions", a), ("rewards", r)):
+                if not np.isfinite(array).all():
+                    raise ValueError(f"episode {i}: {name} contain NaN or inf")
+
+    @property
+    def obs_dim(self) -> int:
+        return self.observations[0].shape[-1]
+
+    @property
+    def action_dim(self) -> int:
+        return self.actions[0].shape[-1]
+
+    @property
+    def n_transitions(self) -> int:
+        return sum(len(a) for a in self.actions)
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Maps each dim's [low, high] to [-1, 1] (Diffuser's limits normalizer)."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+    @classmethod
+    def fit(cls, data: np.ndarray) -> Normalizer:
+        return cls(data.min(axis=0).astype(np.float32), data.max(axis=0).astype(np.float32))
+
+    @property
+    def _scale(self) -> np.ndarray:
+        span = self.high - self.low
+        return np.where(span > 1e-8, span, 1.0).astype(np.float32)
+
+    def normalize(self, x):
+        if isinstance(x, torch.Tensor):
+            return 2 * (x - torch.as_tensor(self.low)) / torch.as_tensor(self._scale) - 1
+        return (2 * (x - self.low) / self._scale - 1).astype(np.float32)
+
+    def unnormalize(self, x):
+        if isinstance(x, torch.Tensor):
+            return (x + 1) / 2 * torch.as_tensor(self._scale) + torch.as_tensor(self.low)
+        return ((x + 1) / 2 * self._scale + self.low).astype(np.float32)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"low": self.low.tolist(), "high": self.high.tolist()}
+
+    @classmethod
+    def from_dict(cls, data) -> Normalizer:
+        return cls(np.asarray(data["low"], dtype=np.float32), np.asarray(data["high"], dtype=np.float32))
+
+
+def returns_to_go(rewards: np.ndarray, terminated: bool, config: FutureDDConfig) -> np.ndarray:
+    """Discounted return from each step to the episode's end, for N+1 rows (0 at
+    the last observation), with DD's termination penalty, over returns_scale."""
+    rewards = rewards.astype(np.float64).copy()
+    if terminated and len(rewards):
+        rewards[-1] += config.termination_penalty
+    rtg = np.zeros(len(rewards) + 1)
+    for t in reversed(range(len(rewards))):
+        rtg[t] = rewards[t] + config.discount * rtg[t + 1]
+    return (rtg / config.returns_scale).astype(np.float32)
+
+
+class WindowSampler:
+    """Samples training windows from episodes, all in numpy, as torch batches."""
+
+    def __init__(self, episodes: Episodes, config: FutureDDConfig, obs_normalizer: Normalizer,
+                 action_normalizer: Normalizer):
+        self.config = config
+        lengths = np.array([len(a) for a in episodes.actions])  # N_i; each has N_i + 1 rows
+        self.offsets = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])
+        self.n_actions = lengths
+        self.obs = obs_normalizer.normalize(np.concatenate(episodes.observations).astype(np.float32))
+        padded_actions = [np.vstack([a, np.zeros((1, a.shape[1]))]) for a in episodes.actions]
+        self.actions = action_normalizer.normalize(np.concatenate(padded_actions).astype(np.float32))
+        self.rtg = np.concatenate([returns_to_go(r, d, config) for r, d in
+                                   zip(episodes.rewards, episodes.terminated, strict=True)])
+        # The current row (t0 + history - 1) must have an action and a next observation.
+        starts = [(i, t0) for i, n in enumerate(lengths) for t0 in range(0, n - config.history + 1)]
+        if not starts:
+            raise ValueError(f"no episode is longer than history={config.history} steps")
+        self.starts = np.array(starts)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        cfg = self.config
+        episode, t0 = self.starts[rng.integers(len(self.starts), size=batch_size)].T
+        n = self.n_actions[episode][:, None]  # last row index of each episode
+        offset = self.offsets[episode][:, None]
+        rows = t0[:, None] + np.arange(cfg.horizon)  # (B, H) time index in the episode
+        row_valid = rows <= n
+        action_valid = rows < n
+        index = offset + np.minimum(rows, n)
+        batch = {
+            "obs": self.obs[index] * row_valid[..., None],
+            "actions": self.actions[index] * action_valid[..., None],
+            "row_valid": row_valid,
+            "action_valid": action_valid,
+            "row_returns": self.rtg[index] * row_valid,
+            "returns": self.rtg[index[:, cfg.history - 1]][:, None],
+        }
+        if cfg.uses_latent:
+            start = rows + cfg.future_offset  # (B, H)
+            future = start[..., None] + np.arange(cfg.future_length)  # (B, H, L)
+            n3 = n[..., None]
+            future_index = offset[..., None] + np.minimum(future, n3)
+            batch["future_obs"] = self.obs[future_index] * (future <= n3)[..., None]
+            batch["future_actions"] = self.actions[future_index] * (future < n3)[..., None]
+            batch["future_n_obs"] = np.clip(n - start + 1, 0, cfg.future_length)
+            batch["future_n_actions"] = np.clip(n - start, 0, cfg.future_length)
+        return {k: torch.as_tensor(np.ascontiguousarray(v)) for k, v in batch.items()}
+
+
+def episodes_from(dataset, mask=None) -> Episodes:
+    """Episodes from a Minari id, a ``MinariDataset``, an ``Episodes``, or a sequence of
+    episode dicts with observations, actions, rewards and terminations; ``mask``
+    (a ``pomdp_envs.ObservationMask``) is applied to full-state observations."""
+    if isinstance(dataset, Episodes):
+        if mask is not None:
+            raise ValueError("Episodes are already masked; pass mask=None")
+        return dataset
+    if isinstance(dataset, str):
+        import minari
+
+        dataset = minari.load_dataset(dataset)
+    if hasattr(dataset, "iterate_episodes"):
+        dataset = list(dataset.iterate_episodes())
+    observations, actions, rewards, terminated = [], [], [], []
+    for episode in dataset:
+        get = episode.get if isinstance(episode, dict) else lambda k, e=episode: getattr(e, k)
+        obs = get("observations")
+        if mask is not None:
+            obs = mask.apply(obs)
+        elif isinstance(obs, dict):
+            raise ValueError("dict observations need a mask that selects the observation key")
+        observations.append(np.asarray(obs, dtype=np.float32))
+        actions.append(np.asarray(get("actions"), dtype=np.float32))
+        rewards.append(np.asarray(get("rewards"), dtype=np.float32))
+        terminations = np.asarray(get("terminations"))
+        terminated.append(bool(terminations[-1]) if len(terminations) else False)
+    return Episodes(observations, actions, rewards, terminated)
