@@ -34,6 +34,8 @@ from futuredd_agent.model import FutureDDModel
 from offline_data.safe_io import atomic_path
 from offline_data.torch_state import flatten_state, unflatten_state
 
+#: predict's defaults that an agent carries, and saves; each can be overridden per call.
+INFERENCE_SETTINGS = ("target_return", "guidance_weight", "sampler", "sampling_steps")
 AgentState = tuple[np.ndarray, np.ndarray]  # per env: (history rows (c, state_dim), number of valid rows)
 
 
@@ -270,6 +272,7 @@ class FutureDD:
             "mask": self.mask.to_dict() if self.mask is not None else None,
             "obs_normalizer": self.obs_normalizer.to_dict() if self.obs_normalizer is not None else None,
             "returns_scale": self.config.returns_scale,
+            "inference": {name: getattr(self, name) for name in INFERENCE_SETTINGS},
             "num_timesteps": self.num_timesteps,
             "versions": versions(),
         }
@@ -319,6 +322,9 @@ class FutureDD:
         if meta["obs_normalizer"] is not None:
             agent.obs_normalizer = Normalizer.from_dict(meta["obs_normalizer"])
         agent.num_timesteps = int(meta["num_timesteps"])
+        for name, value in meta.get("inference", {}).items():
+            if name in INFERENCE_SETTINGS:
+                setattr(agent, name, value)
         agent.model.eval()
         return agent
 

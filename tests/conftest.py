@@ -8,6 +8,13 @@ import pytest  # noqa: E402
 
 import pomdp_envs  # noqa: E402
 
+try:  # one torch thread per test process: pytest-xdist runs one process per core
+    import torch
+
+    torch.set_num_threads(1)
+except ImportError:
+    pass
+
 ALL_IDS = [row[0] for row in pomdp_envs.registered_ids()]
 BASE_TASKS = list(pomdp_envs.BASE_TASKS)
 
@@ -46,3 +53,31 @@ def make():
     yield _make
     for env in made:
         env.close()
+
+
+def random_episodes(env_id: str = "Hopper-v5", n_episodes: int = 12, seed: int = 0) -> list[dict]:
+    """Full-state episodes of a uniform-random policy, as Minari-style dicts."""
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    episodes = []
+    for i in range(n_episodes):
+        obs, _ = env.reset(seed=seed + i)
+        observations, actions, rewards, terminations = [obs], [], [], []
+        while True:
+            action = env.action_space.sample()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            observations.append(obs)
+            actions.append(action)
+            rewards.append(reward)
+            terminations.append(terminated)
+            if terminated or truncated:
+                break
+        episodes.append({"observations": np.array(observations), "actions": np.array(actions),
+                         "rewards": np.array(rewards), "terminations": np.array(terminations)})
+    env.close()
+    return episodes
+
+
+@pytest.fixture(scope="session")
+def hopper_random_episodes():
+    return random_episodes()

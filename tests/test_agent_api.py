@@ -1,0 +1,219 @@
+"""FutureDD's SB3-style API: learn, predict, evaluate_policy, save/load, resume, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from agent_job import TINY, tiny_agent, tiny_episodes
+from safetensors.torch import load_file
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from futuredd_agent import FutureDD
+from futuredd_agent.checkpoint import AGENT_JSON, TRAINER_JSON, WEIGHTS
+
+HERE = Path(__file__).parent
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return tiny_episodes()
+
+
+@pytest.fixture(scope="module")
+def trained(episodes):
+    return tiny_agent().learn(episodes, total_steps=12, progress_bar=False)
+
+
+def _weights(agent):
+    return {k: v.clone() for k, v in agent.model.state_dict().items()}
+
+
+def test_same_seed_same_weights_and_different_seed_differs(episodes):
+    a = _weights(tiny_agent(seed=3).learn(episodes, total_steps=6, progress_bar=False))
+    b = _weights(tiny_agent(seed=3).learn(episodes, total_steps=6, progress_bar=False))
+    c = _weights(tiny_agent(seed=4).learn(episodes, total_steps=6, progress_bar=False))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+@pytest.mark.parametrize("variant", ["futuredd", "dd", "futuredd_wor"])
+def test_every_variant_trains_and_acts(variant, episodes):
+    agent = tiny_agent(variant=variant).learn(episodes, total_steps=3, progress_bar=False)
+    env = gym.make("pomdp_envs/Hopper-D2-v0")
+    action, _ = agent.predict(env.reset(seed=0)[0])
+    assert action.shape == env.action_space.shape and action in env.action_space
+
+
+def test_evaluate_policy_runs_on_a_dummy_vec_env(trained):
+    venv = DummyVecEnv([lambda: gym.make("pomdp_envs/Hopper-D2-v0", max_episode_steps=15)] * 2)
+    rewards, lengths = evaluate_policy(trained, venv, n_eval_episodes=4, return_episode_rewards=True)
+    assert len(rewards) == 4 and all(1 <= n <= 15 for n in lengths)
+
+
+def test_predict_carries_history_and_resets_it_on_episode_start(trained):
+    obs = np.stack([gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=s)[0] for s in range(3)])
+    _, state = trained.predict(obs)
+    assert state[1].tolist() == [1, 1, 1]
+    _, state = trained.predict(obs, state=state)
+    _, state = trained.predict(obs, state=state)
+    assert state[1].tolist() == [TINY["history"]] * 3  # the queue is capped at c
+    _, state = trained.predict(obs, state=state, episode_start=np.array([True, False, False]))
+    assert state[1].tolist() == [1, TINY["history"], TINY["history"]]
+
+
+def test_per_call_overrides_reach_the_planner(trained, monkeypatch):
+    obs = gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=0)[0]
+    calls = []
+    plan = trained.ema.plan_actions
+
+    def spy(history, lengths, target, weight, generator, sampler, steps):
+        calls.append((target, weight, sampler, steps))
+        return plan(history, lengths, target, weight, generator, sampler, steps)
+
+    monkeypatch.setattr(trained.ema, "plan_actions", spy)
+    trained.predict(obs)
+    trained.predict(obs, target_return=0.3, guidance_weight=2.0, sampler="ddim", sampling_steps=2)
+    monkeypatch.setattr(trained, "guidance_weight", 1.7)
+    trained.predict(obs)
+    cfg = trained.config
+    assert calls == [(cfg.target_return, cfg.guidance_weight, "ddpm", cfg.diffusion_steps),
+                     (0.3, 2.0, "ddim", 2), (cfg.target_return, 1.7, "ddpm", cfg.diffusion_steps)]
+    with pytest.raises(ValueError, match="use sampler='ddim'"):
+        trained.predict(obs, sampling_steps=2)
+
+
+@pytest.mark.parametrize("override", [{"guidance_weight": 3.0}, {"target_return": -2.0},
+                                      {"sampler": "ddim", "ddim_steps": 2}])
+def test_guidance_return_and_sampler_change_the_planned_action(trained, override):
+    history = torch.randn(2, TINY["history"], trained.model.state_dim, generator=torch.Generator().manual_seed(0))
+    lengths = torch.tensor([1, 2])
+    args = {"target_return": 0.9, "guidance_weight": 1.2, "sampler": "ddpm", "ddim_steps": TINY["diffusion_steps"]}
+
+    def plan(**kwargs):
+        return trained.ema.plan_actions(history, lengths, generator=torch.Generator().manual_seed(1), **kwargs)
+
+    base = plan(**args)
+    assert torch.equal(base, plan(**args))
+    assert not torch.allclose(base, plan(**{**args, **override}))
+
+
+def test_save_load_round_trip_gives_identical_actions(trained, tmp_path):
+    env = gym.make("pomdp_envs/Hopper-D2-v0")
+    trained.save(tmp_path / "agent")
+    loaded = FutureDD.load(tmp_path / "agent", env=env)
+    meta = json.loads((tmp_path / "agent" / AGENT_JSON).read_text())
+    assert meta["mask"]["spec"] == "D2" and meta["returns_scale"] == trained.config.returns_scale
+    assert {"torch", "numpy", "gymnasium"} <= meta["versions"].keys()
+    obs = np.stack([env.reset(seed=s)[0] for s in range(2)])
+    trained.set_random_seed(7)
+    loaded.set_random_seed(7)
+    state_a = state_b = None
+    for _ in range(3):
+        a, state_a = trained.predict(obs, state=state_a)
+        b, state_b = loaded.predict(obs, state=state_b)
+        assert np.array_equal(a, b)
+
+
+def test_agent_level_inference_settings_survive_save_and_load(episodes, tmp_path):
+    agent = tiny_agent().learn(episodes, total_steps=2, progress_bar=False)
+    agent.guidance_weight, agent.target_return, agent.sampler, agent.sampling_steps = 1.6, 0.5, "ddim", 2
+    agent.save(tmp_path / "agent")
+    loaded = FutureDD.load(tmp_path / "agent")
+    assert (loaded.guidance_weight, loaded.target_return, loaded.sampler, loaded.sampling_steps) == (1.6, 0.5, "ddim", 2)
+
+
+def test_load_errors_are_clear(trained, tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a saved FutureDD agent"):
+        FutureDD.load(tmp_path / "nothing")
+    trained.save(tmp_path / "a")
+    (tmp_path / "a" / WEIGHTS).write_bytes(b"not safetensors at all")
+    with pytest.raises(ValueError, match="corrupt"):
+        FutureDD.load(tmp_path / "a")
+    trained.save(tmp_path / "b")
+    (tmp_path / "b" / AGENT_JSON).write_text("{ truncated")
+    with pytest.raises(ValueError, match="corrupt"):
+        FutureDD.load(tmp_path / "b")
+    trained.save(tmp_path / "c")
+    with pytest.raises(ValueError, match="does not match the checkpoint"):
+        FutureDD.load(tmp_path / "c", env=gym.make("pomdp_envs/Hopper-F-v0"))
+    trained.save(tmp_path / "d")
+    meta = json.loads((tmp_path / "d" / AGENT_JSON).read_text())
+    meta["config"]["unet_dim"] = 16
+    (tmp_path / "d" / AGENT_JSON).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="does not match the model"):
+        FutureDD.load(tmp_path / "d")
+
+
+@pytest.mark.parametrize(
+    "observation, message",
+    [
+        (np.zeros(11), r"shape \(9,\) or \(n_envs, 9\)"),
+        (np.zeros((2, 3, 9)), r"shape \(9,\) or \(n_envs, 9\)"),
+        (np.array(["a"] * 9), "float observation"),
+        (np.full(9, np.nan), "NaN or inf"),
+        (np.array([np.inf] + [0.0] * 8), "NaN or inf"),
+    ],
+)
+def test_predict_rejects_bad_observations(trained, observation, message):
+    with pytest.raises(ValueError, match=message):
+        trained.predict(observation)
+
+
+def test_predict_rejects_a_state_of_another_batch(trained):
+    _, state = trained.predict(np.zeros((2, 9)))
+    with pytest.raises(ValueError, match="state must hold history"):
+        trained.predict(np.zeros((3, 9)), state=state)
+
+
+def test_losses_go_to_the_sb3_logger(episodes, tmp_path):
+    agent = tiny_agent()
+    agent.set_logger(configure(str(tmp_path), ["csv"]))
+    agent.learn(episodes, total_steps=4, progress_bar=False, log_interval=2)
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"train/total", "train/diffusion", "train/inverse", "train/kl_prior"} <= set(header)
+
+
+def test_an_sb3_callback_can_stop_training(episodes):
+    class StopAt(BaseCallback):
+        def _on_step(self):
+            return self.model.num_timesteps < 3
+
+    agent = tiny_agent().learn(episodes, total_steps=50, callback=StopAt(), progress_bar=False)
+    assert agent.num_timesteps == 3
+
+
+def test_kill_9_mid_training_then_resume_matches_an_uninterrupted_run(tmp_path):
+    total = 4 * TINY["checkpoint_every"]
+    env = {**os.environ, "PYTHONPATH": str(HERE.parent)}
+    straight = tmp_path / "straight"
+    subprocess.run([sys.executable, HERE / "agent_job.py", straight, str(total)], check=True, env=env,
+                   capture_output=True)
+
+    killed = tmp_path / "killed"
+    slow = {**env, "FUTUREDD_TEST_STEP_DELAY": "0.3"}  # so that the kill lands well before `total`
+    job = subprocess.Popen([sys.executable, HERE / "agent_job.py", killed, str(total)], env=slow,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (killed / TRAINER_JSON).exists() and time.time() < deadline:
+        time.sleep(0.05)
+    job.send_signal(signal.SIGKILL)
+    job.wait()
+    steps_at_kill = json.loads((killed / AGENT_JSON).read_text())["num_timesteps"]
+    assert 0 < steps_at_kill < total
+
+    subprocess.run([sys.executable, HERE / "agent_job.py", killed, str(total), "--resume"], check=True, env=env,
+                   capture_output=True)
+    resumed, uninterrupted = load_file(str(killed / WEIGHTS)), load_file(str(straight / WEIGHTS))
+    assert resumed.keys() == uninterrupted.keys()
+    assert all(torch.equal(resumed[k], uninterrupted[k]) for k in resumed)

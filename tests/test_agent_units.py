@@ -1,0 +1,159 @@
+"""FutureDD's parts: KL, guidance, schedule, in-painting, windows and presets."""
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Normal, kl_divergence
+
+from futuredd_agent import PRESETS, VARIANTS, make_config
+from futuredd_agent.data import Episodes, Normalizer, WindowSampler
+from futuredd_agent.diffusion import GaussianDiffusion, cosine_beta_schedule, guided_epsilon
+from futuredd_agent.model import FutureDDModel
+from futuredd_agent.nets.future import gaussian_kl
+
+
+def test_gaussian_kl_matches_torch_distributions():
+    g = torch.Generator().manual_seed(0)
+    mu_q, ls_q, mu_p, ls_p = (torch.randn(50, 8, generator=g) for _ in range(4))
+    expected = kl_divergence(Normal(mu_q, ls_q.exp()), Normal(mu_p, ls_p.exp())).sum(-1)
+    torch.testing.assert_close(gaussian_kl(mu_q, ls_q, mu_p, ls_p), expected)
+    standard = kl_divergence(Normal(mu_q, ls_q.exp()), Normal(torch.zeros(8), torch.ones(8))).sum(-1)
+    torch.testing.assert_close(gaussian_kl(mu_q, ls_q), standard)
+
+
+def test_guidance_follows_eq_2_and_steers_towards_the_condition():
+    cond, uncond = torch.tensor([1.0, 2.0]), torch.tensor([0.0, 1.0])
+    torch.testing.assert_close(guided_epsilon(cond, uncond, 0.0), uncond)
+    torch.testing.assert_close(guided_epsilon(cond, uncond, 1.0), cond)
+    guided = guided_epsilon(cond, uncond, 1.2)
+    torch.testing.assert_close(guided, uncond + 1.2 * (cond - uncond))
+    # Past the conditional estimate, away from the unconditional one (Algorithm 1 line 12 would go the other way).
+    assert torch.all((guided - cond) * (cond - uncond) > 0)
+
+
+@pytest.mark.parametrize("steps", [20, 200])
+def test_cosine_schedule(steps):
+    betas = cosine_beta_schedule(steps)
+    assert betas.shape == (steps,) and np.all(betas > 0) and np.all(betas <= 0.999)
+    alphas_cumprod = np.cumprod(1 - betas)
+    assert np.all(np.diff(alphas_cumprod) < 0)
+    s = 0.008
+    f = np.cos((np.arange(1, steps + 1) / steps + s) / (1 + s) * np.pi / 2) ** 2 / np.cos(s / (1 + s) * np.pi / 2) ** 2
+    unclipped = betas < 0.999
+    np.testing.assert_allclose(alphas_cumprod[unclipped], f[unclipped], rtol=1e-6, atol=1e-9)
+    diffusion = GaussianDiffusion(steps)
+    total = diffusion.sqrt_alphas_cumprod ** 2 + diffusion.sqrt_one_minus_alphas_cumprod ** 2
+    torch.testing.assert_close(total, torch.ones(steps))
+
+
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+def test_inpainting_keeps_the_history_rows_exactly(sampler):
+    diffusion = GaussianDiffusion(10)
+    g = torch.Generator().manual_seed(0)
+    known = torch.randn(3, 8, 5, generator=g)
+    rows = (torch.arange(8)[None] < torch.tensor([1, 3, 4])[:, None])[..., None]
+    seen = []
+
+    def denoise(x, k):
+        seen.append(x.clone())
+        return torch.sin(x * 3 + k[:, None, None])  # any function: the check is on in-painting
+
+    out = diffusion.sample(denoise, known.shape, lambda x: torch.where(rows, known, x), lambda x: x, 0.5, g,
+                           sampler, ddim_steps=4)
+    for x in [*seen, out]:
+        assert torch.equal(torch.where(rows, x, 0), torch.where(rows, known, 0))
+    assert not torch.equal(torch.where(rows, 0, out), torch.where(rows, 0, known))
+
+
+def _labelled_episodes(lengths, obs_dim=3, act_dim=2):
+    """Episode i has every observation and action equal to i + 1: leaks show."""
+    return Episodes(
+        [np.full((n + 1, obs_dim), i + 1.0, np.float32) for i, n in enumerate(lengths)],
+        [np.full((n, act_dim), i + 1.0, np.float32) for i, n in enumerate(lengths)],
+        [np.ones(n, np.float32) for n in lengths],
+        [True] * len(lengths),
+    )
+
+
+def _identity_normalizer(dim):
+    return Normalizer(np.full(dim, -1, np.float32), np.ones(dim, np.float32))
+
+
+def test_windows_never_cross_episodes_and_pad_with_masked_zeros():
+    config = make_config("cpu", horizon=8, history=2, future_length=4, future_offset=1)
+    lengths = [3, 10, 5]
+    sampler = WindowSampler(_labelled_episodes(lengths), config, _identity_normalizer(3), _identity_normalizer(2))
+    batch = {k: v.numpy() for k, v in sampler.sample(512, np.random.default_rng(0)).items()}
+    labels = batch["obs"][..., 0]
+    first = labels[:, :1]
+    valid = batch["row_valid"]
+    assert np.all((labels == first) | ~valid)  # one episode per window
+    assert np.all(labels[~valid] == 0) and np.all(batch["actions"][~batch["action_valid"]] == 0)
+    n = np.array(lengths)[first[:, 0].astype(int) - 1]
+    assert np.array_equal(valid.sum(1), np.minimum(config.horizon, n + 1 - _starts(batch, n, config)))
+    future = batch["future_obs"][..., 0]
+    assert np.all((future == first[..., None]) | (future == 0))
+    n_obs, n_actions = batch["future_n_obs"], batch["future_n_actions"]
+    assert np.array_equal((future != 0).sum(-1), n_obs)
+    assert np.array_equal((batch["future_actions"][..., 0] != 0).sum(-1), n_actions)
+    # Observations run one step past actions: the valid tokens are a prefix o, a, o, a, ..., o.
+    assert np.all((n_actions == n_obs) | (n_actions == np.maximum(n_obs - 1, 0)))
+    assert np.all(((n_actions == n_obs) & (n_obs > 0)) <= (n_obs == config.future_length))
+
+
+def _starts(batch, n, config):
+    """t0 of each window, recovered from the number of valid rows where it is unambiguous."""
+    rows_left = batch["row_valid"].sum(1)
+    return np.where(rows_left < config.horizon, n + 1 - rows_left, 0)
+
+
+def test_padded_rows_do_not_change_the_loss():
+    config = make_config("cpu", horizon=8, history=2, future_length=4, encoder_dropout=0.0)
+    sampler = WindowSampler(_labelled_episodes([3, 4]), config, _identity_normalizer(3), _identity_normalizer(2))
+    batch = sampler.sample(16, np.random.default_rng(1))
+    assert not batch["row_valid"].all()
+    model = FutureDDModel(3, 2, config)
+    poisoned = dict(batch)
+    poisoned["obs"] = torch.where(batch["row_valid"][..., None], batch["obs"], torch.full_like(batch["obs"], 1e3))
+    poisoned["actions"] = torch.where(batch["action_valid"][..., None], batch["actions"], 1e3)
+    clean, dirty = _losses(model, batch), _losses(model, poisoned)
+    # The KL terms and the inverse loss only ever read valid rows. (The denoiser's
+    # convolutions still see padded rows as inputs, so only its targets are masked.)
+    for name in ("kl_standard", "kl_prior", "inverse"):
+        assert dirty[name] == pytest.approx(clean[name], rel=1e-6), name
+
+
+def _losses(model, batch):
+    torch.manual_seed(0)
+    return model.loss(batch)[1]
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_every_preset_and_variant_builds_with_the_right_shapes(preset, variant):
+    config = make_config(preset, variant)
+    model = FutureDDModel(9, 3, config)
+    assert model.state_dim == 9 + config.latent_dim
+    assert hasattr(model, "encoder") == (variant != "dd")
+    x = torch.zeros(2, config.horizon, model.state_dim)
+    eps = model.unet(x, torch.tensor([0, 1]), torch.zeros(2, 1), torch.ones(2))
+    assert eps.shape == x.shape
+
+
+def test_one_paper_training_step(hopper_random_episodes):
+    config = make_config("paper", batch_size=2)
+    episodes = Episodes([e["observations"].astype(np.float32) for e in hopper_random_episodes],
+                        [e["actions"].astype(np.float32) for e in hopper_random_episodes],
+                        [e["rewards"].astype(np.float32) for e in hopper_random_episodes],
+                        [bool(e["terminations"][-1]) for e in hopper_random_episodes])
+    sampler = WindowSampler(episodes, config, Normalizer.fit(np.concatenate(episodes.observations)),
+                            _identity_normalizer(3))
+    model = FutureDDModel(11, 3, config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    before = [p.detach().clone() for p in model.unet.parameters()]
+    loss, logs = model.loss(sampler.sample(config.batch_size, np.random.default_rng(0)))
+    loss.backward()
+    optimizer.step()
+    assert np.isfinite(loss.item()) and {"diffusion", "inverse", "kl_prior", "kl_standard"} <= logs.keys()
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.unet.parameters(), strict=True))
+    assert all(p.grad is not None for p in model.encoder.parameters() if p.requires_grad)
