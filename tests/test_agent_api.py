@@ -130,7 +130,8 @@ def test_agent_level_inference_settings_survive_save_and_load(episodes, tmp_path
     agent.guidance_weight, agent.target_return, agent.sampler, agent.sampling_steps = 1.6, 0.5, "ddim", 2
     agent.save(tmp_path / "agent")
     loaded = FutureDD.load(tmp_path / "agent")
-    assert (loaded.guidance_weight, loaded.target_return, loaded.sampler, loaded.sampling_steps) == (1.6, 0.5, "ddim", 2)
+    settings = (loaded.guidance_weight, loaded.target_return, loaded.sampler, loaded.sampling_steps)
+    assert settings == (1.6, 0.5, "ddim", 2)
 
 
 def test_load_errors_are_clear(trained, tmp_path):

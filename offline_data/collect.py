@@ -1,0 +1,191 @@
+"""Collect D4RL-style datasets from the shipped behaviour checkpoints.
+
+Kinds (D4RL's recipe, DESIGN.md "Datasets"):
+
+- ``random``: uniform actions;
+- ``medium`` / ``expert``: the shipped checkpoint's deterministic (mean) action;
+- ``medium-replay``: an approximation of the SAC replay buffer up to the medium
+  checkpoint, which was not kept. The first ``learning_starts`` training steps
+  were uniform random actions, so that share is collected with random actions;
+  every later checkpoint, from the first to medium, acts with training-time
+  exploration (a sample from its squashed Gaussian) for a share of the steps
+  equal to the env steps it was trained for since the previous checkpoint. The
+  real buffer came from a policy that changed at every gradient step; here each
+  stretch of it is played by the checkpoint that ends the stretch.
+- ``medium-expert``: the medium and expert datasets' episodes, concatenated (so
+  it has twice the steps, as D4RL's 2M).
+
+Every episode is complete and reset with its own seed (stored in the dataset),
+so that it can be replayed alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import closing, contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from offline_data.checkpoints import SHIPPED_DIR, shipped_manifest
+from offline_data.rollout import Episode, Policy, RandomPolicy, collect_episodes, episode_seeds, make_vector_env
+from pomdp_envs.tasks import base_task
+
+KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
+DEFAULT_STEPS = 100_000
+#: D4RL's sizes; medium-replay's is the medium checkpoint's training steps (the replay buffer up to medium).
+D4RL_STEPS = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000, "medium-expert": 2_000_000}
+_KIND_CODES = {kind: i for i, kind in enumerate(KINDS)}
+
+
+def dataset_id(task: str, kind: str, version: int = 0) -> str:
+    """Our Minari id, e.g. ``pomdp/hopper/medium-v0``."""
+    check_kind(kind)
+    return f"pomdp/{task.lower()}/{kind}-v{version}"
+
+
+def check_kind(kind: str) -> None:
+    if kind not in KINDS:
+        raise ValueError(f"unknown dataset kind {kind!r}; known: {', '.join(KINDS)}")
+
+
+class ActorPolicy:
+    """A shipped SB3 SAC actor, one batched forward per step on 1-row-per-env observations.
+
+    ``deterministic`` gives tanh(mean), SB3's deterministic action; otherwise a
+    sample tanh(mean + std * eps) as during training, from a private seeded
+    generator. Actions are rescaled from [-1, 1] to the action space as SB3 does.
+    """
+
+    def __init__(self, path: str | Path, observation_space: gym.Space, action_space: gym.spaces.Box,
+                 deterministic: bool = True, seed: int = 0):
+        import torch
+
+        from offline_data.behavior import load_actor
+
+        self.torch = torch
+        self.actor = load_actor(path, observation_space, action_space)
+        self.deterministic = deterministic
+        self.generator = torch.Generator().manual_seed(seed)
+        self.low, self.high = action_space.low, action_space.high
+        self.dtype = action_space.dtype
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        torch = self.torch
+        with torch.no_grad():
+            obs = torch.as_tensor(observations, dtype=torch.float32)
+            mean, log_std, _ = self.actor.get_action_dist_params(obs)
+            if not self.deterministic:
+                mean = mean + log_std.exp() * torch.randn(mean.shape, generator=self.generator)
+            squashed = torch.tanh(mean).numpy()
+        return (self.low + 0.5 * (squashed + 1.0) * (self.high - self.low)).astype(self.dtype)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A part of a dataset: who acts, and for which share of its steps."""
+
+    name: str
+    share: float
+    checkpoint: Path | None  # None: uniform random actions
+    deterministic: bool
+
+
+def source_env_id(task: str) -> str:
+    """The full-state base env's id (as offline_data.behavior's, without importing SB3)."""
+    return base_task(task).source
+
+
+def _task_manifest(task: str) -> dict:
+    manifest = shipped_manifest()
+    if task not in manifest:
+        raise ValueError(f"no shipped checkpoints for {task!r} (have: {sorted(manifest)}); "
+                         f"train and export them with scripts/train_behavior.py")
+    return manifest[task]
+
+
+def learning_starts() -> int:
+    from offline_data.behavior import SAC_KWARGS
+
+    return SAC_KWARGS["learning_starts"]
+
+
+def medium_replay_segments(records: list[dict], warmup: int) -> list[Segment]:
+    """Shares of the replay buffer up to medium: ``warmup`` random steps, then
+    each checkpoint for the steps it was trained for since the previous one."""
+    records = sorted(records, key=lambda r: r["steps"])
+    total = records[-1]["steps"]
+    segments = [Segment("random-warmup", min(warmup, total) / total, None, False)]
+    previous = warmup
+    for record in records:
+        trained = record["steps"] - max(previous, 0)
+        if trained > 0:
+            segments.append(Segment(f"step_{record['steps']}", trained / total, SHIPPED_DIR / record["file"], False))
+        previous = max(previous, record["steps"])
+    return [s for s in segments if s.share > 0]
+
+
+def segments(task: str, kind: str) -> list[Segment]:
+    check_kind(kind)
+    if kind == "random":
+        return [Segment("random", 1.0, None, False)]
+    if kind == "medium-replay":
+        return medium_replay_segments(_task_manifest(task)["medium_replay"], learning_starts())
+    if kind == "medium-expert":
+        return [s for k in ("medium", "expert") for s in segments(task, k)]
+    return [Segment(kind, 1.0, SHIPPED_DIR / _task_manifest(task)[kind]["file"], True)]
+
+
+def default_steps(task: str, kind: str, steps: int | None, d4rl_sizes: bool) -> int:
+    """Steps of one dataset: ``steps``, or D4RL's size; medium-expert holds two datasets' worth."""
+    if d4rl_sizes:
+        if kind == "medium-replay":
+            return int(_task_manifest(task)["medium"]["steps"])
+        return D4RL_STEPS[kind]
+    steps = DEFAULT_STEPS if steps is None else steps
+    return 2 * steps if kind == "medium-expert" else steps
+
+
+def make_policy(segment: Segment, observation_space, action_space, seed: int) -> Policy:
+    if segment.checkpoint is None:
+        return RandomPolicy(action_space, seed)
+    return ActorPolicy(segment.checkpoint, observation_space, action_space, segment.deterministic, seed)
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """A few-row MLP forward is slower with more threads, badly so on a busy machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def collect_kind(task: str, kind: str, steps: int, num_envs: int = 16, seed: int = 0, mode: str = "sync",
+                 progress: bool = True, max_episode_steps: int | None = None) -> list[Episode]:
+    """The episodes of one dataset kind, about ``steps`` steps in all (see ``collect_episodes``).
+
+    medium-expert collects medium and expert with their own seeds, so that its
+    episodes are exactly those of the medium and expert datasets of half its size.
+    """
+    if kind == "medium-expert":
+        return [ep for k in ("medium", "expert")
+                for ep in collect_kind(task, k, steps // 2, num_envs, seed, mode, progress, max_episode_steps)]
+    parts = segments(task, kind)
+    envs = make_vector_env(source_env_id(task), num_envs, mode, max_episode_steps)
+    with closing(envs), one_torch_thread():
+        episodes: list[Episode] = []
+        for index, segment in enumerate(parts):
+            key = (seed, _KIND_CODES[kind], index)
+            policy = make_policy(segment, envs.single_observation_space, envs.single_action_space,
+                                 int(np.random.default_rng(key).integers(2**31 - 1)))
+            budget = max(1, round(steps * segment.share))
+            desc = f"{task} {kind}" + (f" [{segment.name}]" if len(parts) > 1 else "")
+            episodes += collect_episodes(envs, policy, budget, episode_seeds(*key), progress, desc)
+        return episodes

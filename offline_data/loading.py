@@ -1,0 +1,133 @@
+"""Load a Minari dataset, ours or any other of the same env (e.g. a hosted
+``mujoco/hopper/medium-v0``), with a ``pomdp_envs`` mask applied offline.
+
+Steps are concatenated over episodes into flat arrays, which is what a trainer
+samples windows from; ``episode_starts``/``episode_ends`` delimit episodes, and
+the observation after each episode's last step, which has no action, is kept
+apart in ``final_observations``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import minari
+import numpy as np
+
+from pomdp_envs import ObservationMask, get_mask
+
+
+@dataclass(frozen=True)
+class MaskedDataset:
+    """Flat per-step arrays over all episodes (T steps, E episodes).
+
+    ``observations[t]`` is the masked observation the action ``actions[t]`` was
+    taken in; episode ``i`` is ``episode_starts[i]:episode_ends[i]``, and its
+    observation after the last step is ``final_observations[i]``.
+    """
+
+    dataset_id: str
+    observations: np.ndarray  # (T, masked obs dims)
+    actions: np.ndarray  # (T, action dims)
+    rewards: np.ndarray  # (T,)
+    terminations: np.ndarray  # (T,) bool
+    truncations: np.ndarray  # (T,) bool
+    episode_starts: np.ndarray  # (E,) int64
+    episode_ends: np.ndarray  # (E,) int64, exclusive
+    final_observations: np.ndarray  # (E, masked obs dims)
+    mask: ObservationMask | None
+    ref_min_score: float | None
+    ref_max_score: float | None
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_starts)
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.rewards)
+
+    def episode_observations(self, i: int) -> np.ndarray:
+        """Episode ``i``'s N+1 masked observations, as Minari stores them."""
+        start, end = self.episode_starts[i], self.episode_ends[i]
+        return np.concatenate([self.observations[start:end], self.final_observations[i : i + 1]])
+
+    def next_observations(self) -> np.ndarray:
+        """The observation after each step (built on demand: it doubles the memory)."""
+        nxt = np.empty_like(self.observations)
+        nxt[:-1] = self.observations[1:]
+        nxt[self.episode_ends - 1] = self.final_observations
+        return nxt
+
+    def episode_returns(self) -> np.ndarray:
+        return np.add.reduceat(self.rewards, self.episode_starts) if self.num_steps else np.zeros(0)
+
+    def normalized_scores(self, returns) -> np.ndarray:
+        """D4RL-normalized scores, x100, from the dataset's stored reference scores."""
+        if self.ref_min_score is None or self.ref_max_score is None:
+            raise ValueError(f"dataset {self.dataset_id!r} stores no reference scores")
+        return 100.0 * (np.asarray(returns) - self.ref_min_score) / (self.ref_max_score - self.ref_min_score)
+
+
+def _resolve_mask(mask: ObservationMask | str | None) -> ObservationMask | None:
+    if mask is None or isinstance(mask, ObservationMask):
+        return mask
+    if isinstance(mask, str):
+        return get_mask(mask)
+    raise ValueError(f"mask must be an ObservationMask, a pomdp_envs env id or None; got {type(mask).__name__}")
+
+
+def load_masked(dataset: str | minari.MinariDataset, mask: ObservationMask | str | None = None) -> MaskedDataset:
+    """Load ``dataset`` (a Minari id or a ``MinariDataset``) and mask its observations.
+
+    ``mask`` is an ``ObservationMask``, a ``pomdp_envs`` id whose mask to use
+    (e.g. ``pomdp_envs/Hopper-D2-v0``), or None for the full state.
+    """
+    if isinstance(dataset, str):
+        dataset = minari.load_dataset(dataset)
+    if not isinstance(dataset, minari.MinariDataset):
+        raise ValueError(f"dataset must be a Minari id or a MinariDataset; got {type(dataset).__name__}")
+    name = dataset.spec.dataset_id
+    mask = _resolve_mask(mask)
+    space = dataset.observation_space
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"dataset {name!r} has observation space {space}; load_masked needs flat Box observations")
+    if mask is not None and (mask.key is not None or mask.size != space.shape[0]):
+        raise ValueError(f"mask {mask.spec!r} is for {mask.size}-dim observations"
+                         f"{f' under key {mask.key!r}' if mask.key else ''}, but dataset {name!r} has "
+                         f"{space.shape[0]}-dim observations")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "final", "act", "rew", "term", "trunc")}
+    lengths = []
+    for episode in dataset.iterate_episodes():
+        obs = np.asarray(episode.observations)
+        n = len(episode.rewards)
+        if n == 0 or obs.shape[0] != n + 1:
+            raise ValueError(f"dataset {name!r} episode {episode.id} has {obs.shape[0]} observations for {n} steps; "
+                             f"Minari episodes have N+1")
+        for field in ("observations", "actions", "rewards"):
+            if not np.all(np.isfinite(getattr(episode, field))):
+                raise ValueError(f"dataset {name!r} episode {episode.id} has NaN or infinite {field}")
+        obs = obs if mask is None else mask.apply(obs)
+        parts["obs"].append(obs[:-1])
+        parts["final"].append(obs[-1:])
+        parts["act"].append(np.asarray(episode.actions))
+        parts["rew"].append(np.asarray(episode.rewards, dtype=np.float64))
+        parts["term"].append(np.asarray(episode.terminations, dtype=bool))
+        parts["trunc"].append(np.asarray(episode.truncations, dtype=bool))
+        lengths.append(n)
+    if not lengths:
+        raise ValueError(f"dataset {name!r} has no episodes")
+    metadata = dataset.storage.metadata
+    ends = np.cumsum(lengths, dtype=np.int64)
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    return MaskedDataset(
+        dataset_id=name, observations=cat["obs"], actions=cat["act"], rewards=cat["rew"], terminations=cat["term"],
+        truncations=cat["trunc"], episode_starts=ends - np.asarray(lengths, dtype=np.int64), episode_ends=ends,
+        final_observations=cat["final"], mask=mask,
+        ref_min_score=_optional_float(metadata.get("ref_min_score")),
+        ref_max_score=_optional_float(metadata.get("ref_max_score")))
+
+
+def _optional_float(value) -> float | None:
+    return None if value is None else float(value)
