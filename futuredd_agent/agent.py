@@ -118,11 +118,13 @@ class FutureDD:
         ``checkpoint_dir``, a training checkpoint is written there atomically every
         ``config.checkpoint_every`` steps and at the end.
 
-        ``dataset``: a Minari id, a ``MinariDataset``, ``futuredd_agent.data.Episodes``
-        or a list of episode dicts; full-state observations are masked with
-        ``mask`` (default: the agent's own).
+        ``dataset``: a Minari id or ``MinariDataset`` (full-state observations,
+        masked with ``mask``, by default the agent's own), the arrays of
+        ``offline_data.loading.load_masked`` (already masked), or a list of
+        full-state episode dicts.
         """
-        mask = mask if mask is not None else self.mask
+        already_masked = isinstance(dataset, Episodes) or hasattr(dataset, "episode_starts")
+        mask = None if already_masked else (mask if mask is not None else self.mask)
         episodes = episodes_from(dataset, mask)
         if episodes.obs_dim != self.observation_space.shape[0] or episodes.action_dim != self.action_space.shape[0]:
             raise ValueError(f"dataset gives observations of {episodes.obs_dim} dims and actions of "

@@ -23,7 +23,7 @@ class FutureDDConfig:
     encoder_embed: int = 32
     encoder_layers: int = 1
     encoder_heads: int = 2
-    encoder_dropout: float = 0.1
+    encoder_dropout: float = 0.0  # PDT uses 0.1; on the CPU dropout costs a fifth of a step
     prior_hidden: int = 128
     log_std_min: float = -10.0
     log_std_max: float = 2.0
@@ -110,7 +110,7 @@ class FutureDDConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(
         horizon=100, history=20, diffusion_steps=200, unet_dim=128, unet_mults=(1, 4, 8),
-        latent_dim=16, future_length=20, encoder_embed=512, encoder_layers=4, encoder_heads=4,
+        latent_dim=16, future_length=20, encoder_embed=512, encoder_layers=4, encoder_heads=4, encoder_dropout=0.1,
         batch_size=32, learning_rate=2e-4, ema_decay=0.995, ema_every=10, ema_start=2000,
         ddim_steps=20, checkpoint_every=10_000,
     ),

@@ -153,30 +153,50 @@ class WindowSampler:
 
 
 def episodes_from(dataset, mask=None) -> Episodes:
-    """Episodes from a Minari id, a ``MinariDataset``, an ``Episodes``, or a sequence of
-    episode dicts with observations, actions, rewards and terminations; ``mask``
-    (a ``pomdp_envs.ObservationMask``) is applied to full-state observations."""
-    if isinstance(dataset, Episodes):
-        if mask is not None:
-            raise ValueError("Episodes are already masked; pass mask=None")
-        return dataset
-    if isinstance(dataset, str):
-        import minari
+    """Masked episodes from what ``FutureDD.learn`` accepts.
 
-        dataset = minari.load_dataset(dataset)
-    if hasattr(dataset, "iterate_episodes"):
-        dataset = list(dataset.iterate_episodes())
+    ``dataset`` is a Minari id or a ``MinariDataset`` (loaded with
+    ``offline_data.loading.load_masked`` and ``mask``, a
+    ``pomdp_envs.ObservationMask`` or env id), an already masked
+    ``MaskedDataset`` or ``Episodes``, or a sequence of episode dicts with
+    full-state observations (N+1), actions, rewards and terminations.
+    """
+    if isinstance(dataset, Episodes):
+        _no_second_mask(mask)
+        return dataset
+    if isinstance(dataset, str) or hasattr(dataset, "iterate_episodes"):
+        from offline_data.loading import load_masked
+
+        dataset, mask = load_masked(dataset, mask), None
+    if hasattr(dataset, "episode_starts"):  # offline_data.loading.MaskedDataset
+        _no_second_mask(mask)
+        return _from_masked_dataset(dataset)
     observations, actions, rewards, terminated = [], [], [], []
-    for episode in dataset:
-        get = episode.get if isinstance(episode, dict) else lambda k, e=episode: getattr(e, k)
-        obs = get("observations")
+    for i, episode in enumerate(dataset):
+        try:
+            obs, act, rew, term = (episode[k] for k in ("observations", "actions", "rewards", "terminations"))
+        except (KeyError, TypeError):
+            raise ValueError(f"episode {i} must be a dict of observations, actions, rewards, terminations") from None
         if mask is not None:
             obs = mask.apply(obs)
-        elif isinstance(obs, dict):
-            raise ValueError("dict observations need a mask that selects the observation key")
         observations.append(np.asarray(obs, dtype=np.float32))
-        actions.append(np.asarray(get("actions"), dtype=np.float32))
-        rewards.append(np.asarray(get("rewards"), dtype=np.float32))
-        terminations = np.asarray(get("terminations"))
-        terminated.append(bool(terminations[-1]) if len(terminations) else False)
+        actions.append(np.asarray(act, dtype=np.float32))
+        rewards.append(np.asarray(rew, dtype=np.float32))
+        terminated.append(bool(np.asarray(term)[-1]) if len(term) else False)
     return Episodes(observations, actions, rewards, terminated)
+
+
+def _no_second_mask(mask) -> None:
+    if mask is not None:
+        raise ValueError("this data is already masked; pass mask=None")
+
+
+def _from_masked_dataset(data) -> Episodes:
+    spans = list(zip(data.episode_starts, data.episode_ends, strict=True))
+    return Episodes(
+        [np.vstack([data.observations[s:e], data.final_observations[i:i + 1]]).astype(np.float32)
+         for i, (s, e) in enumerate(spans)],
+        [data.actions[s:e].astype(np.float32) for s, e in spans],
+        [data.rewards[s:e].astype(np.float32) for s, e in spans],
+        [bool(data.terminations[e - 1]) for _, e in spans],
+    )

@@ -19,6 +19,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+import pomdp_envs
 from futuredd_agent import FutureDD
 from futuredd_agent.checkpoint import AGENT_JSON, TRAINER_JSON, WEIGHTS
 
@@ -218,3 +219,32 @@ def test_kill_9_mid_training_then_resume_matches_an_uninterrupted_run(tmp_path):
     resumed, uninterrupted = load_file(str(killed / WEIGHTS)), load_file(str(straight / WEIGHTS))
     assert resumed.keys() == uninterrupted.keys()
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in resumed)
+
+
+def test_learn_takes_a_minari_id_a_minari_dataset_or_masked_arrays_alike(episodes, tmp_path, monkeypatch):
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    from offline_data.loading import load_masked
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    buffers = [EpisodeBuffer(id=i, observations=e["observations"], actions=e["actions"].astype(np.float32),
+                             rewards=e["rewards"], terminations=e["terminations"],
+                             truncations=np.zeros_like(e["terminations"]))
+               for i, e in enumerate(episodes)]
+    minari.create_dataset_from_buffers("test/hopper/random-v0", buffer=buffers, env="Hopper-v5",
+                                       data_format="hdf5", algorithm_name="random")
+    dataset = minari.load_dataset("test/hopper/random-v0")
+    mask = tiny_agent().mask
+    runs = [tiny_agent().learn(source, total_steps=3, progress_bar=False)
+            for source in ("test/hopper/random-v0", dataset, load_masked(dataset, mask), episodes)]
+    reference = _weights(runs[0])
+    for agent in runs[1:]:
+        assert all(torch.equal(reference[k], v) for k, v in _weights(agent).items())
+    assert np.array_equal(runs[0].obs_normalizer.low, runs[-1].obs_normalizer.low)
+
+
+def test_learn_rejects_data_of_the_wrong_width(episodes):
+    agent = tiny_agent()
+    with pytest.raises(ValueError, match="is the mask right"):
+        agent.learn(episodes, total_steps=1, progress_bar=False, mask=pomdp_envs.get_mask("pomdp_envs/Hopper-P-v0"))

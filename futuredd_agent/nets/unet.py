@@ -56,7 +56,9 @@ class TemporalUnet(nn.Module):
         widths = [channels, *(dim * m for m in mults)]
         stages = list(zip(widths[:-1], widths[1:], strict=True))
         embed_dim = 2 * dim
-        self.time_mlp = nn.Sequential(SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
+        self.time_mlp = nn.Sequential(
+            SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
         self.return_mlp = nn.Sequential(
             nn.Linear(1, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
         )
@@ -69,7 +71,7 @@ class TemporalUnet(nn.Module):
                 nn.Conv1d(w_out, w_out, 3, stride=2, padding=1) if not last else nn.Identity(),
             ]))
         mid = widths[-1]
-        self.mid = nn.ModuleList([ResidualTemporalBlock(mid, mid, embed_dim), ResidualTemporalBlock(mid, mid, embed_dim)])
+        self.mid = nn.ModuleList([ResidualTemporalBlock(mid, mid, embed_dim) for _ in range(2)])
         self.ups = nn.ModuleList()
         for w_in, w_out in reversed(stages[1:]):  # every up stage up-samples, as in Diffuser
             self.ups.append(nn.ModuleList([
@@ -79,7 +81,8 @@ class TemporalUnet(nn.Module):
             ]))
         self.final = nn.Sequential(Conv1dBlock(dim, dim), nn.Conv1d(dim, channels, 1))
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, returns: torch.Tensor, use_returns: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, k: torch.Tensor, returns: torch.Tensor,
+                use_returns: torch.Tensor) -> torch.Tensor:
         """``returns`` (batch, 1); ``use_returns`` (batch,) 1 for conditional, 0 for the empty condition."""
         embedding = torch.cat([self.time_mlp(k), self.return_mlp(returns) * use_returns[:, None]], dim=-1)
         h = x.transpose(1, 2)
