@@ -37,7 +37,8 @@ class FutureDDConfig:
     guidance_weight: float = 1.2
     target_return: float = 0.9  # in units of returns_scale
     temperature: float = 0.5  # alpha: scales the std of x_K and of every step's noise
-    clip_denoised: bool = True  # clip predicted x_0's observation part to the normalizer's [-1, 1]
+    clip_denoised: bool = True  # clip predicted x_0: observations to the normalizer's [-1, 1], z to +-latent_clip
+    latent_clip: float = 3.0  # z is KL-regularized towards N(0, I); unclipped, DDPM's last steps blow it up
     sampler: str = "ddpm"  # or "ddim"
     ddim_steps: int = 10
     # Returns: discounted return-to-go from each step, divided by returns_scale.

@@ -116,7 +116,8 @@ class FutureDDModel(nn.Module):
         def clip(x0):
             if not cfg.clip_denoised:
                 return x0
-            return torch.cat([x0[..., : self.obs_dim].clamp(-1, 1), x0[..., self.obs_dim:]], dim=-1)
+            bound = cfg.latent_clip
+            return torch.cat([x0[..., : self.obs_dim].clamp(-1, 1), x0[..., self.obs_dim:].clamp(-bound, bound)], -1)
 
         def denoise(x, k):
             eps = self.unet(torch.cat([x, x]), torch.cat([k, k]), returns, use_returns)

@@ -157,3 +157,23 @@ def test_one_paper_training_step(hopper_random_episodes):
     assert np.isfinite(loss.item()) and {"diffusion", "inverse", "kl_prior", "kl_standard"} <= logs.keys()
     assert any(not torch.equal(a, b) for a, b in zip(before, model.unet.parameters(), strict=True))
     assert all(p.grad is not None for p in model.encoder.parameters() if p.requires_grad)
+
+
+def test_planned_trajectories_stay_in_the_clipped_range():
+    """DDPM's last steps amplify x_0 errors ~30x (betas clipped at 0.999): unclipped latents blew up."""
+    config = make_config("cpu", horizon=8, history=2)
+    model = FutureDDModel(3, 2, config).eval()
+    captured = {}
+    sample = model.diffusion.sample
+
+    def spy(*args, **kwargs):
+        captured["x"] = sample(*args, **kwargs)
+        return captured["x"]
+
+    model.diffusion.sample = spy
+    history = torch.zeros(4, config.history, model.state_dim)
+    model.plan_actions(history, torch.tensor([1, 2, 2, 1]), 0.9, 1.2, torch.Generator().manual_seed(0), "ddpm",
+                       config.diffusion_steps)
+    planned = captured["x"][:, config.history:]
+    assert planned[..., :3].abs().max() <= 1.0 + 1e-4
+    assert planned[..., 3:].abs().max() <= config.latent_clip + 1e-4
