@@ -31,17 +31,18 @@ def random_episodes(n_episodes: int, length: int, obs_dim: int, act_dim: int, se
 
 
 def _timed(fn, repeats: int) -> float:
-    fn()  # warm-up
     start = time.perf_counter()
     for _ in range(repeats):
         fn()
     return (time.perf_counter() - start) / repeats
 
 
-def bench(preset: str, variant: str, train_steps: int, latency_repeats: int, obs_dim=9, act_dim=3) -> list[dict]:
+def bench(preset: str, variant: str, train_steps: int, latency_repeats: int, batch_size: int | None = None,
+          obs_dim=9, act_dim=3) -> list[dict]:
     observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64)
     action_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
-    agent = FutureDD(observation_space, action_space, config=preset, variant=variant, seed=0)
+    overrides = {} if batch_size is None else {"batch_size": batch_size}
+    agent = FutureDD(observation_space, action_space, config=preset, variant=variant, seed=0, **overrides)
     episodes = random_episodes(8, 3 * agent.config.horizon, obs_dim, act_dim)
     agent.learn(episodes, total_steps=1, progress_bar=False)  # warm-up and normalizer
     start = time.perf_counter()
@@ -49,6 +50,7 @@ def bench(preset: str, variant: str, train_steps: int, latency_repeats: int, obs
     steps_per_s = train_steps / (time.perf_counter() - start)
     rows = []
     cfg = agent.config
+    agent.predict(np.zeros((10, obs_dim)), sampler="ddim", sampling_steps=2)  # warm-up
     for sampler, steps in (("ddpm", cfg.diffusion_steps), ("ddim", cfg.ddim_steps)):
         for n_envs in (1, 10):
             obs = np.zeros((n_envs, obs_dim))
@@ -66,6 +68,9 @@ def main(argv=None) -> None:
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     parser.add_argument("--variants", nargs="+", default=["futuredd", "dd"])
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--paper-batch", type=int, default=4,
+                        help="training batch for the paper preset: its batch of 32 (H=100 rows, each with a "
+                             "512-wide encoder pass) ran out of this machine's 24 GiB")
     parser.add_argument("--out", default="runs/bench/agent.json")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -73,7 +78,8 @@ def main(argv=None) -> None:
     for preset in args.presets:
         for variant in args.variants:
             cheap = preset == "cpu"
-            rows += bench(preset, variant, train_steps=30 if cheap else 3, latency_repeats=3 if cheap else 1)
+            rows += bench(preset, variant, train_steps=30 if cheap else 3, latency_repeats=3 if cheap else 1,
+                          batch_size=None if cheap else args.paper_batch)
             _print(rows[-4:])
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -186,6 +186,15 @@ def test_losses_go_to_the_sb3_logger(episodes, tmp_path):
     assert {"train/total", "train/diffusion", "train/inverse", "train/kl_prior"} <= set(header)
 
 
+def test_log_dir_writes_stdout_csv_and_tensorboard(episodes, tmp_path, capsys):
+    tiny_agent().learn(episodes, total_steps=2, progress_bar=False, log_interval=1, log_dir=tmp_path,
+                       log_formats=("stdout", "csv", "tensorboard"))
+    printed = capsys.readouterr().out
+    assert "train/" in printed and "diffusion" in printed and "kl_prior" in printed
+    assert (tmp_path / "progress.csv").stat().st_size > 0
+    assert list(tmp_path.rglob("events.out.tfevents.*"))
+
+
 def test_an_sb3_callback_can_stop_training(episodes):
     class StopAt(BaseCallback):
         def _on_step(self):
