@@ -85,18 +85,47 @@ def save_training_state(model: SAC, directory: Path) -> None:
         (tmp / "state.json").write_text(json.dumps({"parameters": structure, "counters": counters}))
 
 
-def load_training_state(model: SAC, directory: Path) -> None:
+def load_training_state(model: SAC, directory: Path) -> bool:
+    """Restore a training state; returns whether it held the replay buffer.
+
+    The shipped copy of a state (offline_data/checkpoints/<task>/resume/) has
+    no buffer, which is too large for the repository: see ``refill_replay_buffer``.
+    """
     state = json.loads((directory / "state.json").read_text())
     model.set_parameters(unflatten_state(state["parameters"], load_file(str(directory / "parameters.safetensors"))),
                          exact_match=True, device="cpu")
-    arrays = load_numpy(str(directory / "replay_buffer.safetensors"))
-    buffer, counters = model.replay_buffer, state["counters"]
-    for name in _BUFFER_FIELDS:
-        getattr(buffer, name)[: len(arrays[name])] = arrays[name]
-    buffer.pos, buffer.full = counters["buffer_pos"], counters["buffer_full"]
+    counters = state["counters"]
     model.num_timesteps = counters["num_timesteps"]
     model._n_updates = counters["n_updates"]
     model._episode_num = counters["episode_num"]
+    buffer_file = directory / "replay_buffer.safetensors"
+    if not buffer_file.exists():
+        return False
+    arrays = load_numpy(str(buffer_file))
+    buffer = model.replay_buffer
+    for name in _BUFFER_FIELDS:
+        getattr(buffer, name)[: len(arrays[name])] = arrays[name]
+    buffer.pos, buffer.full = counters["buffer_pos"], counters["buffer_full"]
+    return True
+
+
+def refill_replay_buffer(model: SAC, steps: int, seed: int) -> None:
+    """Fill an empty replay buffer with ``steps`` transitions of the current
+    policy with its training-time exploration, so that training can go on
+    from a state shipped without its buffer (the old buffer's older, weaker
+    transitions are lost: resuming this way is not bit-exact)."""
+    env = model.get_env()
+    env.seed(seed)
+    obs = env.reset()
+    for _ in range(steps):
+        action, _ = model.predict(obs, deterministic=False)
+        next_obs, reward, done, infos = env.step(action)
+        real_next = next_obs.copy()
+        for i, info in enumerate(infos):
+            if done[i] and info.get("terminal_observation") is not None:
+                real_next[i] = info["terminal_observation"]
+        model.replay_buffer.add(obs, real_next, model.policy.scale_action(action), reward, done, infos)
+        obs = next_obs
 
 
 class CheckpointCallback(BaseCallback):

@@ -6,8 +6,11 @@ checkpoints that datasets are collected from.
     python scripts/train_behavior.py export --task Hopper
 
 ``train`` writes actors, manifest.json and a resumable state under
-runs/behavior/<task>/; ``export`` copies the medium, expert and medium-replay
-checkpoints into offline_data/checkpoints/ and updates its manifest.
+runs/behavior/<task>/; ``export`` copies the actors, the run's manifest and the
+state without its replay buffer into offline_data/checkpoints/<task>/ and
+records the medium, expert and medium-replay choice in its manifest.json.
+``train --resume`` on a machine without runs/ continues from that shipped copy,
+refilling the replay buffer with the current policy first.
 """
 
 from __future__ import annotations
@@ -20,7 +23,14 @@ from pathlib import Path
 import torch
 from stable_baselines3.common.logger import configure
 
-from offline_data.behavior import CheckpointCallback, load_training_state, make_sac, read_manifest
+from offline_data.behavior import (
+    SAC_KWARGS,
+    CheckpointCallback,
+    load_training_state,
+    make_sac,
+    read_manifest,
+    refill_replay_buffer,
+)
 from offline_data.checkpoints import SHIPPED_DIR, select_checkpoints, update_shipped_manifest
 
 
@@ -31,8 +41,13 @@ def train(args) -> None:
     if run_dir.exists() and not args.resume and read_manifest(run_dir / "manifest.json"):
         raise SystemExit(f"{run_dir} already holds a run: pass --resume to continue it, or remove it")
     model = make_sac(args.task, args.seed)
+    shipped = SHIPPED_DIR / args.task
+    if args.resume and not (resume_dir / "state.json").exists() and (shipped / "resume" / "state.json").exists():
+        _seed_run_from_shipped(shipped, run_dir)  # a new machine: continue from the repository's copy
     if args.resume and (resume_dir / "state.json").exists():
-        load_training_state(model, resume_dir)
+        if not load_training_state(model, resume_dir):
+            print(f"no replay buffer in {resume_dir}: refilling it with the current policy")
+            refill_replay_buffer(model, SAC_KWARGS["learning_starts"], seed=args.seed + model.num_timesteps)
         print(f"resumed {args.task} at {model.num_timesteps} steps")
     model.set_logger(configure(str(run_dir / "logs"), ["csv", "tensorboard"] if args.tensorboard else ["csv"]))
     callback = CheckpointCallback(args.task, run_dir, every=args.checkpoint_every, seed=args.seed)
@@ -41,14 +56,28 @@ def train(args) -> None:
         model.learn(remaining, callback=callback, reset_num_timesteps=False, progress_bar=not args.no_progress)
 
 
+def _seed_run_from_shipped(shipped: Path, run_dir: Path) -> None:
+    (run_dir / "actors").mkdir(parents=True, exist_ok=True)
+    for actor in shipped.glob("step_*.safetensors"):
+        shutil.copyfile(actor, run_dir / "actors" / actor.name)
+    shutil.copyfile(shipped / "run_manifest.json", run_dir / "manifest.json")
+    shutil.copytree(shipped / "resume", run_dir / "resume", dirs_exist_ok=True)
+
+
 def export(args) -> None:
+    """Ship every actor (a few hundred kB each), the run's manifest and its
+    training state without the replay buffer, so that another machine can
+    regenerate every dataset and resume training."""
     run_dir = Path(args.out) / args.task
     records = read_manifest(run_dir / "manifest.json")
     chosen = select_checkpoints(records)
     dest = SHIPPED_DIR / args.task
-    dest.mkdir(parents=True, exist_ok=True)
-    for record in chosen["medium_replay"] + [chosen["expert"]]:
+    (dest / "resume").mkdir(parents=True, exist_ok=True)
+    for record in records:
         shutil.copyfile(run_dir / record.file, dest / Path(record.file).name)
+    shutil.copyfile(run_dir / "manifest.json", dest / "run_manifest.json")
+    for name in ("parameters.safetensors", "state.json"):
+        shutil.copyfile(run_dir / "resume" / name, dest / "resume" / name)
     update_shipped_manifest(args.task, chosen)
     print(f"exported {args.task}: medium at {chosen['medium'].steps} steps "
           f"({chosen['medium'].return_mean:.0f}), expert at {chosen['expert'].steps} "

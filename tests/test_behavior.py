@@ -1,0 +1,28 @@
+"""Behaviour-policy training state: saved without pickling, restored with or without its replay buffer."""
+
+import numpy as np
+import torch
+
+from offline_data.behavior import load_training_state, make_sac, refill_replay_buffer, save_training_state
+
+
+def test_training_state_round_trip_and_resume_without_the_buffer(tmp_path):
+    model = make_sac("Hopper", seed=0)
+    model.learn(300)
+    save_training_state(model, tmp_path / "state")
+
+    restored = make_sac("Hopper", seed=1)
+    assert load_training_state(restored, tmp_path / "state")
+    assert restored.num_timesteps == model.num_timesteps == 300
+    assert restored.replay_buffer.pos == 300
+    np.testing.assert_array_equal(restored.replay_buffer.observations[:300], model.replay_buffer.observations[:300])
+    for (name, a), b in zip(model.policy.state_dict().items(), restored.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+
+    (tmp_path / "state" / "replay_buffer.safetensors").unlink()  # as shipped in the repository
+    shipped = make_sac("Hopper", seed=2)
+    assert not load_training_state(shipped, tmp_path / "state")
+    assert shipped.num_timesteps == 300 and shipped.replay_buffer.pos == 0
+    refill_replay_buffer(shipped, 50, seed=0)
+    assert shipped.replay_buffer.pos == 50
+    assert np.abs(shipped.replay_buffer.actions[:50]).max() <= 1.0
