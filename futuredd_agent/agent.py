@@ -139,6 +139,8 @@ class FutureDD:
         if self.obs_normalizer is None:
             self.obs_normalizer = Normalizer.fit(np.concatenate(episodes.observations))
         sampler = WindowSampler(episodes, self.config, self.obs_normalizer, self.action_normalizer)
+        if self.target_return is None:
+            self.target_return = sampler.best_return
         if log_dir is not None:
             self.set_logger(configure(str(log_dir), list(log_formats)))
         callback = self._init_callback(callback)
@@ -214,6 +216,9 @@ class FutureDD:
                 raise ValueError(f"episode_start must have one flag per env ({n}); got shape {starts.shape}")
             lengths = np.where(starts, 0, lengths)
         target = self.target_return if target_return is None else target_return
+        if target is None:
+            raise ValueError("no target_return: pass one, set agent.target_return, or learn() first (the default "
+                             "is the best return-to-go in the training data)")
         sampler = sampler or self.sampler
         steps = sampling_steps or self.sampling_steps
         if sampler == "ddpm" and steps != cfg.diffusion_steps:

@@ -35,7 +35,9 @@ class FutureDDConfig:
     unet_mults: tuple[int, ...] = (1, 2, 4)
     condition_dropout: float = 0.25
     guidance_weight: float = 1.2
-    target_return: float = 0.9  # in units of returns_scale
+    # In units of returns_scale. None: the highest return-to-go in the training data (set by learn). Decision
+    # Diffuser's 0.9 suits D4RL hopper data at returns_scale 400; far above a dataset's best, planning fails.
+    target_return: float | None = None
     temperature: float = 0.5  # alpha: scales the std of x_K and of every step's noise
     clip_denoised: bool = True  # clip predicted x_0: observations to the normalizer's [-1, 1], z to +-latent_clip
     latent_clip: float = 3.0  # z is KL-regularized towards N(0, I); unclipped, DDPM's last steps blow it up
@@ -113,7 +115,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         horizon=100, history=20, diffusion_steps=200, unet_dim=128, unet_mults=(1, 4, 8),
         latent_dim=16, future_length=20, encoder_embed=512, encoder_layers=4, encoder_heads=4, encoder_dropout=0.1,
         batch_size=32, learning_rate=2e-4, ema_decay=0.995, ema_every=10, ema_start=2000,
-        ddim_steps=20, checkpoint_every=10_000,
+        ddim_steps=20, checkpoint_every=10_000, target_return=0.9,
     ),
     "cpu": dict(),
 }

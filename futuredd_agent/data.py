@@ -123,6 +123,11 @@ class WindowSampler:
     def __len__(self) -> int:
         return len(self.starts)
 
+    @property
+    def best_return(self) -> float:
+        """The highest return-to-go of any step, in units of returns_scale."""
+        return float(self.rtg.max())
+
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         cfg = self.config
         episode, t0 = self.starts[rng.integers(len(self.starts), size=batch_size)].T

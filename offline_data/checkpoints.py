@@ -1,7 +1,9 @@
 """The shipped behaviour checkpoints and how they are chosen (D4RL's recipe).
 
 - expert: the last checkpoint of the run;
-- medium: the first checkpoint whose deterministic return reaches a third of the expert's;
+- medium: D4RL's early-stopped policy at "about a third" of the expert's return: of the
+  checkpoints up to the first that reaches a third, the one whose return is closest to it
+  (SAC's returns can jump past a third between two checkpoints);
 - medium-replay: every checkpoint from the start of training up to medium.
 """
 
@@ -24,7 +26,9 @@ def select_checkpoints(records: list[CheckpointRecord]) -> dict:
         raise ValueError("the run has no checkpoints yet")
     records = sorted(records, key=lambda r: r.steps)
     expert = records[-1]
-    medium = next(r for r in records if r.return_mean >= MEDIUM_FRACTION * expert.return_mean)
+    target = MEDIUM_FRACTION * expert.return_mean
+    first = next(i for i, r in enumerate(records) if r.return_mean >= target)
+    medium = min(records[: first + 1], key=lambda r: abs(r.return_mean - target))
     return {"expert": expert, "medium": medium, "medium_replay": [r for r in records if r.steps <= medium.steps]}
 
 

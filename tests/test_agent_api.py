@@ -56,6 +56,14 @@ def test_every_variant_trains_and_acts(variant, episodes):
     assert action.shape == env.action_space.shape and action in env.action_space
 
 
+def test_the_default_target_return_is_the_best_return_in_the_data(trained, episodes):
+    from futuredd_agent.data import returns_to_go
+
+    best = max(returns_to_go(e["rewards"], bool(e["terminations"][-1]), trained.config).max() for e in episodes)
+    assert trained.config.target_return is None
+    assert trained.target_return == pytest.approx(float(best))
+
+
 def test_evaluate_policy_runs_on_a_dummy_vec_env(trained):
     venv = DummyVecEnv([lambda: gym.make("pomdp_envs/Hopper-D2-v0", max_episode_steps=15)] * 2)
     rewards, lengths = evaluate_policy(trained, venv, n_eval_episodes=4, return_episode_rewards=True)
@@ -88,8 +96,9 @@ def test_per_call_overrides_reach_the_planner(trained, monkeypatch):
     monkeypatch.setattr(trained, "guidance_weight", 1.7)
     trained.predict(obs)
     cfg = trained.config
-    assert calls == [(cfg.target_return, cfg.guidance_weight, "ddpm", cfg.diffusion_steps),
-                     (0.3, 2.0, "ddim", 2), (cfg.target_return, 1.7, "ddpm", cfg.diffusion_steps)]
+    default = trained.target_return
+    assert calls == [(default, cfg.guidance_weight, "ddpm", cfg.diffusion_steps),
+                     (0.3, 2.0, "ddim", 2), (default, 1.7, "ddpm", cfg.diffusion_steps)]
     with pytest.raises(ValueError, match="use sampler='ddim'"):
         trained.predict(obs, sampling_steps=2)
 

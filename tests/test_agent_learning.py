@@ -1,12 +1,14 @@
 """FutureDD-cpu learns: trained briefly on a small masked Hopper dataset, its return
 is clearly above a uniform-random policy's on the same masked env and seeds.
 
-The data are rollouts of the shipped ``medium`` behaviour checkpoint. Measured
-here with the interim 20k-step checkpoint (episodes returning 213): over these 5
-seeds and a 100-step limit the random policy returned 28 and FutureDD-cpu after
-600 steps 193; after 1500 steps, on full episodes, FutureDD-cpu returned 215.
-The thresholds sit far from both: 3x the random return for the short CI run; 5x
-and half the dataset's mean return for the slow run.
+The short CI run learns from rollouts of the first shipped behaviour checkpoint
+(20k SAC steps; its episodes return about 213 and last about 100 steps), which
+later training never changes. Measured here: over these 5 seeds and a 100-step
+limit the random policy returned 28 and FutureDD-cpu after 600 steps 193. The
+threshold, 3x random, sits far from both.
+
+The slow run learns from the shipped ``medium`` checkpoint (about a third of the
+expert) for longer; see its own docstring.
 """
 
 import gymnasium as gym
@@ -17,7 +19,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import pomdp_envs
 from futuredd_agent import FutureDD
-from offline_data.collect import collect_kind
+from offline_data.checkpoints import SHIPPED_DIR, shipped_manifest
+from offline_data.collect import ActorPolicy, collect_kind, source_env_id
+from offline_data.rollout import collect_episodes, episode_seeds, make_vector_env
 
 ENV_ID = pomdp_envs.env_id("Hopper", "D2")
 
@@ -41,8 +45,16 @@ def _returns(policy, n_episodes, max_steps, seed=100):
     return np.array(rewards)
 
 
-def _train(steps, dataset_steps):
-    episodes = collect_kind("Hopper", "medium", steps=dataset_steps, num_envs=8, seed=0, progress=False)
+def _first_checkpoint_episodes(steps):
+    first = min(shipped_manifest()["Hopper"]["medium_replay"], key=lambda r: r["steps"])
+    envs = make_vector_env(source_env_id("Hopper"), num_envs=8)
+    policy = ActorPolicy(SHIPPED_DIR / first["file"], envs.single_observation_space, envs.single_action_space)
+    episodes = collect_episodes(envs, policy, steps, episode_seeds(0), progress=False)
+    envs.close()
+    return episodes
+
+
+def _train(steps, episodes):
     data = [{"observations": e.observations, "actions": e.actions, "rewards": e.rewards,
              "terminations": e.terminations} for e in episodes]
     env = gym.make(ENV_ID)
@@ -53,7 +65,7 @@ def _train(steps, dataset_steps):
 
 
 def test_futuredd_cpu_beats_random_after_a_short_run():
-    agent, _, action_space = _train(steps=600, dataset_steps=20_000)
+    agent, _, action_space = _train(steps=600, episodes=_first_checkpoint_episodes(20_000))
     random_returns = _returns(UniformRandom(action_space), n_episodes=5, max_steps=100)
     agent_returns = _returns(agent, n_episodes=5, max_steps=100)
     print(f"random {random_returns.mean():.1f}, FutureDD-cpu (600 steps) {agent_returns.mean():.1f}")
@@ -62,10 +74,12 @@ def test_futuredd_cpu_beats_random_after_a_short_run():
 
 @pytest.mark.slow
 def test_futuredd_cpu_learns_on_masked_hopper():
-    agent, data_return, action_space = _train(steps=3000, dataset_steps=50_000)
+    """FutureDD-cpu for 4000 steps on 50k steps of the medium checkpoint's rollouts."""
+    episodes = collect_kind("Hopper", "medium", steps=50_000, num_envs=8, seed=0, progress=False)
+    agent, data_return, action_space = _train(steps=4000, episodes=episodes)
     random_returns = _returns(UniformRandom(action_space), n_episodes=10, max_steps=1000)
     agent_returns = _returns(agent, n_episodes=10, max_steps=1000)
     print(f"random {random_returns.mean():.1f}, dataset {data_return:.1f}, "
-          f"FutureDD-cpu (3000 steps) {agent_returns.mean():.1f} +- {agent_returns.std():.1f}")
+          f"FutureDD-cpu (4000 steps) {agent_returns.mean():.1f} +- {agent_returns.std():.1f}")
     assert agent_returns.mean() > 5 * random_returns.mean()
     assert agent_returns.mean() > 0.5 * data_return
