@@ -1,6 +1,8 @@
 """The shipped behaviour checkpoints and how they are chosen (D4RL's recipe).
 
-- expert: the last checkpoint of the run;
+- expert: the checkpoint with the best deterministic return. D4RL took the final policy of
+  a finished run; ours are cut short by the CPU budget, and SAC's return dips between
+  checkpoints (Hopper went from 2894 at 200k steps to 846 at 220k);
 - medium: D4RL's early-stopped policy at "about a third" of the expert's return: of the
   checkpoints up to the first that reaches a third, the one whose return is closest to it
   (SAC's returns can jump past a third between two checkpoints);
@@ -25,7 +27,7 @@ def select_checkpoints(records: list[CheckpointRecord]) -> dict:
     if not records:
         raise ValueError("the run has no checkpoints yet")
     records = sorted(records, key=lambda r: r.steps)
-    expert = records[-1]
+    expert = max(records, key=lambda r: r.return_mean)
     target = MEDIUM_FRACTION * expert.return_mean
     first = next(i for i, r in enumerate(records) if r.return_mean >= target)
     medium = min(records[: first + 1], key=lambda r: abs(r.return_mean - target))

@@ -74,7 +74,13 @@ def test_futuredd_cpu_beats_random_after_a_short_run():
 
 @pytest.mark.slow
 def test_futuredd_cpu_learns_on_masked_hopper():
-    """FutureDD-cpu for 4000 steps on 50k steps of the medium checkpoint's rollouts."""
+    """FutureDD-cpu for 4000 steps on 50k steps of the medium checkpoint's rollouts.
+
+    The bar is what "learns" should mean: 5x random and half the data's return.
+    It is NOT met yet. Measured on 2026-12-13 with medium = the 140k-step
+    checkpoint (episodes returning 525): random 22.5, FutureDD-cpu 104.5 +- 130.9
+    over 10 episodes (some hop, some fall at once).
+    """
     episodes = collect_kind("Hopper", "medium", steps=50_000, num_envs=8, seed=0, progress=False)
     agent, data_return, action_space = _train(steps=4000, episodes=episodes)
     random_returns = _returns(UniformRandom(action_space), n_episodes=10, max_steps=1000)
