@@ -54,11 +54,11 @@ def _first_checkpoint_episodes(steps):
     return episodes
 
 
-def _train(steps, episodes):
+def _train(steps, episodes, variant="futuredd"):
     data = [{"observations": e.observations, "actions": e.actions, "rewards": e.rewards,
              "terminations": e.terminations} for e in episodes]
     env = gym.make(ENV_ID)
-    agent = FutureDD(env.observation_space, env.action_space, config="cpu", seed=0,
+    agent = FutureDD(env.observation_space, env.action_space, config="cpu", variant=variant, seed=0,
                      mask=env.get_wrapper_attr("observation_mask"))
     agent.learn(data, total_steps=steps, progress_bar=False)
     return agent, np.mean([e.episode_return for e in episodes]), env.action_space
@@ -73,19 +73,21 @@ def test_futuredd_cpu_beats_random_after_a_short_run():
 
 
 @pytest.mark.slow
-def test_futuredd_cpu_learns_on_masked_hopper():
-    """FutureDD-cpu for 4000 steps on 50k steps of the medium checkpoint's rollouts.
+@pytest.mark.parametrize("variant", ["futuredd", "dd"])
+def test_cpu_preset_learns_on_masked_hopper(variant):
+    """The cpu preset for 4000 steps on 50k steps of the medium checkpoint's rollouts.
 
     The bar is what "learns" should mean: 5x random and half the data's return.
-    It is NOT met yet. Measured on 2026-12-13 with medium = the 140k-step
-    checkpoint (episodes returning 525): random 22.5, FutureDD-cpu 104.5 +- 130.9
-    over 10 episodes (some hop, some fall at once).
+    FutureDD does NOT meet it yet; Decision Diffuser does. Measured on 2026-12-13
+    with medium = the 140k-step checkpoint (episodes returning 525), 10 episodes:
+    random 22.5; FutureDD-cpu 104.5 +- 130.9 (some hop, some fall at once);
+    DD-cpu 297.0 +- 3.1.
     """
     episodes = collect_kind("Hopper", "medium", steps=50_000, num_envs=8, seed=0, progress=False)
-    agent, data_return, action_space = _train(steps=4000, episodes=episodes)
+    agent, data_return, action_space = _train(steps=4000, episodes=episodes, variant=variant)
     random_returns = _returns(UniformRandom(action_space), n_episodes=10, max_steps=1000)
     agent_returns = _returns(agent, n_episodes=10, max_steps=1000)
     print(f"random {random_returns.mean():.1f}, dataset {data_return:.1f}, "
-          f"FutureDD-cpu (4000 steps) {agent_returns.mean():.1f} +- {agent_returns.std():.1f}")
+          f"{variant}-cpu (4000 steps) {agent_returns.mean():.1f} +- {agent_returns.std():.1f}")
     assert agent_returns.mean() > 5 * random_returns.mean()
     assert agent_returns.mean() > 0.5 * data_return
