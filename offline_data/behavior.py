@@ -24,7 +24,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.sac.policies import SACPolicy
 
-import pomdp_envs
+from offline_data import source_env_id
 from offline_data.references import normalized_score
 from offline_data.safe_io import atomic_path, write_json
 from offline_data.torch_state import flatten_state, unflatten_state
@@ -33,11 +33,6 @@ from offline_data.torch_state import flatten_state, unflatten_state
 SAC_KWARGS = {"learning_starts": 10_000, "buffer_size": 1_000_000, "batch_size": 256}
 EVAL_EPISODES = 10
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
-
-
-def source_env_id(task: str) -> str:
-    """The Gymnasium id of a base task's full-state env (e.g. Hopper-v5)."""
-    return pomdp_envs.BASE_TASKS[task].source
 
 
 @dataclass(frozen=True)

@@ -50,12 +50,3 @@ def update_shipped_manifest(task: str, chosen: dict) -> None:
         "medium_replay": [shipped(r) for r in chosen["medium_replay"]],
     }
     write_json(MANIFEST, manifest)
-
-
-def checkpoint_path(task: str, kind: str) -> Path:
-    """The actor file of a shipped ``medium`` or ``expert`` checkpoint."""
-    try:
-        entry = shipped_manifest()[task][kind]
-    except KeyError:
-        raise ValueError(f"no shipped {kind!r} checkpoint for {task!r}; see {MANIFEST}") from None
-    return SHIPPED_DIR / entry["file"]

@@ -29,9 +29,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from offline_data import source_env_id
 from offline_data.checkpoints import SHIPPED_DIR, shipped_manifest
 from offline_data.rollout import Episode, Policy, RandomPolicy, collect_episodes, episode_seeds, make_vector_env
-from pomdp_envs.tasks import base_task
 
 KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
 DEFAULT_STEPS = 100_000
@@ -91,11 +91,6 @@ class Segment:
     share: float
     checkpoint: Path | None  # None: uniform random actions
     deterministic: bool
-
-
-def source_env_id(task: str) -> str:
-    """The full-state base env's id (as offline_data.behavior's, without importing SB3)."""
-    return base_task(task).source
 
 
 def _task_manifest(task: str) -> dict:
