@@ -246,7 +246,7 @@ class FutureDD:
         obs = np.asarray(observation)
         if obs.dtype.kind not in "fiu":
             raise ValueError(f"expected a float observation array; got dtype {obs.dtype}")
-        if obs.shape not in ((dim,),) and not (obs.ndim == 2 and obs.shape[1] == dim):
+        if obs.ndim not in (1, 2) or obs.shape[-1] != dim:
             raise ValueError(f"expected an observation of shape ({dim},) or (n_envs, {dim}); got {obs.shape}")
         if not np.isfinite(obs).all():
             raise ValueError("observation contains NaN or inf")
@@ -320,9 +320,9 @@ class FutureDD:
                                         ("action", action_space, env.action_space)):
                 if not isinstance(actual, gym.spaces.Box) or not same_box(saved, actual):
                     raise ValueError(f"the env's {name} space {actual} does not match the checkpoint's {saved}")
-        agent = cls(observation_space, action_space, config=config, variant="futuredd", seed=meta["seed"],
+        # The variant's overrides are already in the saved config; applying them again changes nothing.
+        agent = cls(observation_space, action_space, config=config, variant=meta["variant"], seed=meta["seed"],
                     device=device, mask=mask)
-        agent.variant = meta["variant"]
         tensors = read_tensors(path / WEIGHTS)
         load_state_strict(agent.model, tensors, "model.", path / WEIGHTS)
         load_state_strict(agent.ema, tensors, "ema.", path / WEIGHTS)
@@ -347,12 +347,14 @@ class FutureDD:
             (tmp / TRAINER_JSON).write_text(json.dumps(trainer))
 
     def _load_training_state(self, directory: Path) -> None:
-        saved = FutureDD.load(directory, device=str(self.device))
-        if saved.config != self.config:
+        meta = read_json(directory / AGENT_JSON)
+        if FutureDDConfig.from_dict(meta["config"]) != self.config:
             raise ValueError(f"the checkpoint in {directory} was trained with another config")
-        self.model.load_state_dict(saved.model.state_dict())
-        self.ema.load_state_dict(saved.ema.state_dict())
-        self.obs_normalizer, self.num_timesteps = saved.obs_normalizer, saved.num_timesteps
+        weights = read_tensors(directory / WEIGHTS)
+        load_state_strict(self.model, weights, "model.", directory / WEIGHTS)
+        load_state_strict(self.ema, weights, "ema.", directory / WEIGHTS)
+        self.obs_normalizer = Normalizer.from_dict(meta["obs_normalizer"])
+        self.num_timesteps = int(meta["num_timesteps"])
         tensors = read_tensors(directory / TRAINER_WEIGHTS)
         trainer = read_json(directory / TRAINER_JSON)
         self.optimizer.load_state_dict(unflatten_state(trainer["optimizer"], tensors))

@@ -66,9 +66,16 @@ def test_inpainting_keeps_the_history_rows_exactly(sampler):
 
 
 def _labelled_episodes(lengths, obs_dim=3, act_dim=2):
-    """Episode i has every observation and action equal to i + 1: leaks show."""
+    """Episode i has observations and actions equal to i + 1 (leaks show), except that an
+    observation's dim 1 holds its time step + 1 (so windows show where they start)."""
+
+    def observations(i, n):
+        obs = np.full((n + 1, obs_dim), i + 1.0, np.float32)
+        obs[:, 1] = np.arange(1, n + 2)
+        return obs
+
     return Episodes(
-        [np.full((n + 1, obs_dim), i + 1.0, np.float32) for i, n in enumerate(lengths)],
+        [observations(i, n) for i, n in enumerate(lengths)],
         [np.full((n, act_dim), i + 1.0, np.float32) for i, n in enumerate(lengths)],
         [np.ones(n, np.float32) for n in lengths],
         [True] * len(lengths),
@@ -90,7 +97,11 @@ def test_windows_never_cross_episodes_and_pad_with_masked_zeros():
     assert np.all((labels == first) | ~valid)  # one episode per window
     assert np.all(labels[~valid] == 0) and np.all(batch["actions"][~batch["action_valid"]] == 0)
     n = np.array(lengths)[first[:, 0].astype(int) - 1]
-    assert np.array_equal(valid.sum(1), np.minimum(config.horizon, n + 1 - _starts(batch, n, config)))
+    t0 = batch["obs"][:, 0, 1] - 1
+    assert np.all(t0 <= n - config.history)  # the current row has an action and a next observation
+    assert np.array_equal(valid.sum(1), np.minimum(config.horizon, n + 1 - t0))
+    times = batch["obs"][..., 1]
+    assert np.all((times == t0[:, None] + 1 + np.arange(config.horizon)) | ~valid)  # consecutive steps
     future = batch["future_obs"][..., 0]
     assert np.all((future == first[..., None]) | (future == 0))
     n_obs, n_actions = batch["future_n_obs"], batch["future_n_actions"]
@@ -99,12 +110,6 @@ def test_windows_never_cross_episodes_and_pad_with_masked_zeros():
     # Observations run one step past actions: the valid tokens are a prefix o, a, o, a, ..., o.
     assert np.all((n_actions == n_obs) | (n_actions == np.maximum(n_obs - 1, 0)))
     assert np.all(((n_actions == n_obs) & (n_obs > 0)) <= (n_obs == config.future_length))
-
-
-def _starts(batch, n, config):
-    """t0 of each window, recovered from the number of valid rows where it is unambiguous."""
-    rows_left = batch["row_valid"].sum(1)
-    return np.where(rows_left < config.horizon, n + 1 - rows_left, 0)
 
 
 def test_padded_rows_do_not_change_the_loss():

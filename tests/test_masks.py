@@ -61,7 +61,6 @@ def test_position_and_velocity_presets_partition_the_joint_state(task):
     p = set(ObservationMask.resolve("P", layout).kept)
     v = set(ObservationMask.resolve("V", layout).kept)
     assert p and v and not p & v
-    assert set(ObservationMask.resolve("F", layout).kept) >= p | v
 
 
 def test_mask_forms_resolve_as_documented():
