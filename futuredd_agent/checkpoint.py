@@ -30,7 +30,8 @@ def box_to_dict(space: gym.spaces.Box) -> dict[str, Any]:
 
 
 def box_from_dict(data: dict[str, Any]) -> gym.spaces.Box:
-    return gym.spaces.Box(np.asarray(data["low"]), np.asarray(data["high"]), dtype=np.dtype(data["dtype"]))
+    dtype = np.dtype(data["dtype"])
+    return gym.spaces.Box(np.asarray(data["low"], dtype=dtype), np.asarray(data["high"], dtype=dtype), dtype=dtype)
 
 
 def same_box(a: gym.spaces.Box, b: gym.spaces.Box) -> bool:

@@ -81,3 +81,23 @@ def random_episodes(env_id: str = "Hopper-v5", n_episodes: int = 12, seed: int =
 @pytest.fixture(scope="session")
 def hopper_random_episodes():
     return random_episodes()
+
+
+@pytest.fixture(scope="session")
+def tiny_hopper(tmp_path_factory):
+    """A small medium Hopper dataset (Minari, in a temporary root) from the shipped
+    checkpoint, loaded with the D2 mask: (MaskedDataset, env id, Minari root)."""
+    from offline_data.collect import collect_kind, dataset_id
+    from offline_data.loading import load_masked
+    from offline_data.minari_write import write_dataset
+    from offline_data.references import reference_scores
+
+    root = tmp_path_factory.mktemp("minari")
+    name = dataset_id("Hopper", "medium")
+    episodes = collect_kind("Hopper", "medium", steps=600, num_envs=2, seed=1, progress=False)
+    write_dataset(name, episodes, "Hopper-v5", ref_scores=reference_scores("Hopper"), root=root)
+    env_id = "pomdp_envs/Hopper-D2-v0"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(root))
+        data = load_masked(name, env_id)
+    return data, env_id, root

@@ -1,0 +1,137 @@
+"""Offline training for SB3 off-policy algorithms: the dataset goes into an SB3
+replay buffer once, and the algorithm's own ``train`` samples it; no env is
+stepped. ``OfflineAlgorithm`` is a mixin placed before the SB3 class.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.logger import Logger
+from tqdm.auto import tqdm
+
+from baselines.persistence import load_weights, read_baseline, save_baseline
+from offline_data.loading import MaskedDataset, load_masked
+
+#: std floor of observation normalization, as TD3+BC's code uses.
+OBS_STD_EPS = 1e-3
+
+
+def dataset_arrays(dataset, mask=None) -> MaskedDataset:
+    """``dataset``: a ``MaskedDataset`` (already masked), or a Minari id or dataset masked with ``mask``."""
+    if isinstance(dataset, MaskedDataset):
+        return dataset
+    return load_masked(dataset, mask)
+
+
+def replay_buffer_from(data: MaskedDataset, observation_space: gym.spaces.Box, action_space: gym.spaces.Box,
+                       obs_mean: np.ndarray, obs_std: np.ndarray, device: str = "cpu") -> ReplayBuffer:
+    """Every transition of ``data`` in a full SB3 buffer: normalized observations, actions
+    scaled to [-1, 1] as SB3 stores them, ``dones`` = terminations only (a time-limit
+    truncation still bootstraps)."""
+    n = data.num_steps
+    buffer = ReplayBuffer(n, observation_space, action_space, device=device, n_envs=1,
+                          handle_timeout_termination=False)
+    low, high = action_space.low, action_space.high
+    buffer.observations[:, 0] = (data.observations - obs_mean) / obs_std
+    buffer.next_observations[:, 0] = (data.next_observations() - obs_mean) / obs_std
+    buffer.actions[:, 0] = np.clip(2.0 * (data.actions - low) / (high - low) - 1.0, -1.0, 1.0)
+    buffer.rewards[:, 0] = data.rewards
+    buffer.dones[:, 0] = data.terminations
+    buffer.pos, buffer.full = 0, True
+    return buffer
+
+
+class OfflineAlgorithm:
+    """Builds an SB3 off-policy algorithm from spaces, trains it from a dataset,
+    normalizes observations in ``predict``, and saves like the FutureDD agent.
+
+    ``num_timesteps`` counts gradient steps, as FutureDD's does.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box, *, seed: int = 0,
+                 normalize_observations: bool = True, device: str = "cpu", **kwargs: Any):
+        self._constructor_kwargs = {"normalize_observations": normalize_observations, **kwargs}
+        # buffer_size=1: the dataset's own buffer replaces the one SB3 would allocate.
+        super().__init__("MlpPolicy", env=None, seed=seed, device=device, buffer_size=1,
+                         _init_setup_model=False, **kwargs)
+        self.observation_space, self.action_space, self.n_envs = observation_space, action_space, 1
+        self._setup_model()
+        self.normalize_observations = normalize_observations
+        self.obs_mean = np.zeros(observation_space.shape, dtype=np.float64)
+        self.obs_std = np.ones(observation_space.shape, dtype=np.float64)
+        self.set_logger(Logger(folder=None, output_formats=[]))
+
+    # ---------------------------------------------------------------- learning
+    def learn(self, dataset, total_steps: int, callback=None, progress_bar: bool = True, mask=None,
+              log_interval: int = 1000):
+        """``total_steps`` gradient steps on ``dataset`` (see ``dataset_arrays``); the SB3
+        logger dumps every ``log_interval`` steps and callbacks are called every step."""
+        if total_steps < 1:
+            raise ValueError(f"total_steps must be positive; got {total_steps}")
+        data = dataset_arrays(dataset, mask)
+        dims = (data.observations.shape[1], data.actions.shape[1])
+        if dims != (self.observation_space.shape[0], self.action_space.shape[0]):
+            raise ValueError(f"dataset gives observations of {dims[0]} dims and actions of {dims[1]}; the model "
+                             f"expects {self.observation_space.shape[0]} and {self.action_space.shape[0]}")
+        if self.normalize_observations:
+            self.obs_mean = data.observations.mean(axis=0)
+            self.obs_std = data.observations.std(axis=0) + OBS_STD_EPS
+        self.replay_buffer = replay_buffer_from(data, self.observation_space, self.action_space,
+                                                self.obs_mean, self.obs_std, self.device)
+        callback = self._offline_callback(callback)
+        callback.on_training_start(locals(), globals())
+        bar = tqdm(total=total_steps, desc=f"{type(self).__name__}.learn", unit="step", disable=not progress_bar)
+        for step in range(1, total_steps + 1):
+            self._current_progress_remaining = 1.0 - step / total_steps
+            self.train(gradient_steps=1, batch_size=self.batch_size)
+            self.num_timesteps += 1
+            bar.update(1)
+            if not callback.on_step():
+                break
+            if step % log_interval == 0 or step == total_steps:
+                self.logger.record("time/gradient_steps", self.num_timesteps)
+                self.logger.dump(self.num_timesteps)
+        bar.close()
+        callback.on_training_end()
+        self.replay_buffer = None  # the dataset is not part of the model
+        return self
+
+    def _offline_callback(self, callback) -> BaseCallback:
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        elif callback is None:
+            callback = CallbackList([])
+        elif not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        callback.init_callback(self)
+        return callback
+
+    # ---------------------------------------------------------------- acting
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        observation = np.asarray(observation)
+        if not np.isfinite(observation).all():
+            raise ValueError("observation contains NaN or inf")
+        return super().predict((observation - self.obs_mean) / self.obs_std, state, episode_start, deterministic)
+
+    # ---------------------------------------------------------------- files
+    def _saved_kwargs(self) -> dict[str, Any]:
+        return dict(self._constructor_kwargs)
+
+    def save(self, path: str | Path) -> None:
+        save_baseline(self, path, {"kwargs": self._saved_kwargs(), "obs_mean": self.obs_mean.tolist(),
+                                   "obs_std": self.obs_std.tolist()})
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None):
+        meta, observation_space, action_space = read_baseline(path, cls.__name__, env)
+        model = cls(observation_space, action_space, seed=meta["seed"], device=device, **meta["kwargs"])
+        load_weights(model, path)
+        model.obs_mean, model.obs_std = np.asarray(meta["obs_mean"]), np.asarray(meta["obs_std"])
+        model.num_timesteps = int(meta["num_timesteps"])
+        return model

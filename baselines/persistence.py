@@ -1,0 +1,74 @@
+"""Baseline files, in the agent's format: ``weights.safetensors`` (the SB3
+policy's state dict) and ``baseline.json`` (class, constructor arguments,
+spaces, observation statistics). Loading rebuilds the algorithm from the JSON
+and never unpickles, unlike SB3's own zip.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+from futuredd_agent.checkpoint import (
+    box_from_dict,
+    box_to_dict,
+    load_state_strict,
+    read_json,
+    read_tensors,
+    same_box,
+    versions,
+    write_tensors,
+)
+from offline_data.safe_io import atomic_path
+
+WEIGHTS, BASELINE_JSON = "weights.safetensors", "baseline.json"
+FORMAT_VERSION = 1
+
+
+def save_baseline(model, path: str | Path, extra: dict[str, Any]) -> None:
+    """Write ``model`` (an SB3 algorithm built from spaces) atomically as a directory."""
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "class": type(model).__name__,
+        "seed": model.seed,
+        "num_timesteps": int(model.num_timesteps),
+        "observation_space": box_to_dict(model.observation_space),
+        "action_space": box_to_dict(model.action_space),
+        "versions": versions(),
+        **extra,
+    }
+    with atomic_path(path) as tmp:
+        tmp.mkdir()
+        write_tensors(tmp / WEIGHTS, model.policy.state_dict())
+        (tmp / BASELINE_JSON).write_text(json.dumps(meta, indent=2))
+
+
+def read_baseline(path: str | Path, expected_class: str | None = None,
+                  env: gym.Env | None = None) -> tuple[dict[str, Any], gym.spaces.Box, gym.spaces.Box]:
+    """The JSON and spaces of a saved baseline, checked against ``expected_class`` and ``env``."""
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path} is not a saved baseline (expected a directory with {BASELINE_JSON})")
+    meta = read_json(path / BASELINE_JSON)
+    try:
+        if meta["format_version"] != FORMAT_VERSION:
+            raise ValueError(f"{path} has format version {meta['format_version']}; expected {FORMAT_VERSION}")
+        observation_space, action_space = box_from_dict(meta["observation_space"]), box_from_dict(meta["action_space"])
+        saved_class = meta["class"]
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"{path / BASELINE_JSON} is corrupt or not a saved baseline: {err!r}") from err
+    if expected_class is not None and saved_class != expected_class:
+        raise ValueError(f"{path} holds a {saved_class}, not a {expected_class}")
+    if env is not None and not same_box(observation_space, env.observation_space):
+        raise ValueError(f"the env's observation space {env.observation_space} does not match the "
+                         f"checkpoint's {observation_space}")
+    return meta, observation_space, action_space
+
+
+def load_weights(model, path: str | Path) -> None:
+    path = Path(path)
+    load_state_strict(model.policy, read_tensors(path / WEIGHTS), "", path / WEIGHTS)
+    model.policy.set_training_mode(False)

@@ -1,0 +1,94 @@
+"""SAC baselines: offline from the dataset's buffer (a known-weak reference),
+and online on the masked env, optionally with frame stacking.
+
+``OnlineSAC`` with ``frame_stack=k`` trains on the last k masked observations
+(Gymnasium's ``FrameStackObservation``, flattened), and its ``predict`` keeps that
+stack itself in SB3's ``state``, so it is evaluated on the plain masked env like
+every other method. (Given an observation that is already stacked, as SB3's own
+rollouts pass, it acts on it as it is.)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import FlattenObservation, FrameStackObservation
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+
+from baselines.offline import OfflineAlgorithm
+from baselines.persistence import load_weights, read_baseline, save_baseline
+
+
+class OfflineSAC(OfflineAlgorithm, SAC):
+    """SB3's SAC, trained only from the dataset."""
+
+    def __init__(self, observation_space, action_space, **kwargs: Any):
+        kwargs.setdefault("target_entropy", _auto_entropy(action_space))  # SB3 would read it from the env
+        super().__init__(observation_space, action_space, **kwargs)
+
+
+def _auto_entropy(action_space: gym.spaces.Box) -> float:
+    """SB3's "auto" target entropy, -dim(A)."""
+    return -float(np.prod(action_space.shape))
+
+
+def stacked_env(env_id: str, frame_stack: int, **kwargs) -> gym.Env:
+    env = gym.make(env_id, **kwargs)
+    return env if frame_stack == 1 else FlattenObservation(FrameStackObservation(env, frame_stack))
+
+
+class OnlineSAC(SAC):
+    """SB3's SAC learning online on ``env_id`` (a masked ``pomdp_envs`` id)."""
+
+    def __init__(self, env_id: str | None, frame_stack: int = 1, seed: int = 0, device: str = "cpu",
+                 learning_starts: int = 10_000, _spaces: tuple[gym.spaces.Box, gym.spaces.Box] | None = None,
+                 **kwargs: Any):
+        if not isinstance(frame_stack, int) or frame_stack < 1:
+            raise ValueError(f"frame_stack must be a positive integer; got {frame_stack!r}")
+        self.env_id, self.frame_stack = env_id, frame_stack
+        self._constructor_kwargs = {"learning_starts": learning_starts, **kwargs}
+        if _spaces:
+            kwargs.setdefault("target_entropy", _auto_entropy(_spaces[1]))
+        env = None if _spaces else make_vec_env(lambda: stacked_env(env_id, frame_stack), n_envs=1, seed=seed)
+        super().__init__("MlpPolicy", env, seed=seed, device=device, learning_starts=learning_starts,
+                         _init_setup_model=_spaces is None, **kwargs)
+        if _spaces:  # loading: no env, only the spaces the policy was trained on
+            self.observation_space, self.action_space = _spaces
+            self.n_envs = 1
+            self._setup_model()
+        self.frame_dim = self.observation_space.shape[0] // frame_stack
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        obs = np.asarray(observation, dtype=np.float64)
+        if self.frame_stack == 1 or obs.shape[-1] == self.observation_space.shape[0]:
+            return super().predict(observation, state, episode_start, deterministic)
+        single = obs.ndim == 1
+        obs = obs.reshape(-1, self.frame_dim)
+        if state is None:
+            stack = np.repeat(obs[:, None], self.frame_stack, axis=1)
+        else:
+            stack = np.roll(np.asarray(state, dtype=np.float64), -1, axis=1)
+            stack[:, -1] = obs
+        if episode_start is not None:  # like FrameStackObservation's "reset" padding
+            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+            stack[starts] = obs[starts, None]
+        flat = stack.reshape(len(obs), -1)
+        actions, _ = super().predict(flat[0] if single else flat, None, None, deterministic)
+        return actions, stack
+
+    def save(self, path: str | Path) -> None:
+        save_baseline(self, path, {"kwargs": self._constructor_kwargs, "env_id": self.env_id,
+                                   "frame_stack": self.frame_stack})
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None) -> OnlineSAC:
+        meta, observation_space, action_space = read_baseline(path, cls.__name__)
+        model = cls(meta["env_id"], meta["frame_stack"], seed=meta["seed"], device=device,
+                    _spaces=(observation_space, action_space), **meta["kwargs"])
+        load_weights(model, path)
+        model.num_timesteps = int(meta["num_timesteps"])
+        return model

@@ -1,0 +1,115 @@
+"""The benchmark's methods: one name per method, one way to build and train each.
+
+Offline methods train for ``steps`` gradient steps on the masked dataset;
+online methods (``sac_online*``) take ``steps`` env steps on the masked env and
+never see the dataset. Names are what the table's columns and the result files use.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+from stable_baselines3.common.callbacks import BaseCallback
+
+from benchmarking.harness import ProgressFn
+
+
+@dataclass(frozen=True)
+class Method:
+    label: str  # the table's column header
+    offline: bool
+    build: Callable[..., Any]  # (observation_space, action_space, env_id, seed, mask) -> model with learn/predict
+
+
+def _futuredd(variant: str):
+    def build(observation_space, action_space, env_id, seed, mask, preset="cpu"):
+        from futuredd_agent import FutureDD
+
+        return FutureDD(observation_space, action_space, config=preset, variant=variant, seed=seed, mask=mask)
+
+    return build
+
+
+def _td3bc(**kwargs):
+    def build(observation_space, action_space, env_id, seed, mask, preset="cpu"):
+        from baselines import TD3BC
+
+        return TD3BC(observation_space, action_space, seed=seed, **kwargs)
+
+    return build
+
+
+def _offline_sac(observation_space, action_space, env_id, seed, mask, preset="cpu"):
+    from baselines import OfflineSAC
+
+    return OfflineSAC(observation_space, action_space, seed=seed)
+
+
+def _online_sac(frame_stack: int):
+    def build(observation_space, action_space, env_id, seed, mask, preset="cpu"):
+        from baselines import OnlineSAC
+
+        return OnlineSAC(env_id, frame_stack=frame_stack, seed=seed)
+
+    return build
+
+
+METHODS: dict[str, Method] = {
+    "futuredd": Method("FutureDD", True, _futuredd("futuredd")),
+    "dd": Method("DD", True, _futuredd("dd")),
+    "futuredd_wor": Method("FutureDD w/oR", True, _futuredd("futuredd_wor")),
+    "td3bc": Method("TD3+BC", True, _td3bc()),
+    "td3": Method("TD3 (offline)", True, _td3bc(alpha=None)),
+    "sac": Method("SAC (offline)", True, _offline_sac),
+    "bc": Method("BC", True, _td3bc(alpha=0.0, policy_delay=1)),
+    "sac_online": Method("SAC (online)", False, _online_sac(1)),
+    "sac_online_stack4": Method("SAC (online, 4 frames)", False, _online_sac(4)),
+}
+#: The methods the paper's Figure 2 compares.
+DIFFUSION_METHODS = ("futuredd", "dd", "futuredd_wor")
+
+
+def check_method(name: str) -> Method:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}") from None
+
+
+def train_method(name: str, env_id: str, dataset, steps: int, seed: int, preset: str = "cpu",
+                 progress: ProgressFn | None = None, progress_bar: bool = False):
+    """Build ``name`` for the masked ``env_id`` and train it: on ``dataset`` (a ``MaskedDataset``
+    with the env's mask) for ``steps`` gradient steps, or online for ``steps`` env steps."""
+    method = check_method(name)
+    from pomdp_envs import get_mask
+
+    env = gym.make(env_id)
+    observation_space, action_space = env.observation_space, env.action_space
+    env.close()
+    model = method.build(observation_space, action_space, env_id, seed, get_mask(env_id), preset=preset)
+    callback = None if progress is None else ProgressCallback(progress, steps)
+    if method.offline:
+        model.learn(dataset, steps, callback=callback, progress_bar=progress_bar)
+    else:
+        model.learn(steps, callback=callback, progress_bar=progress_bar)
+    return model
+
+
+class ProgressCallback(BaseCallback):
+    """Reports ``progress(done, total)`` every ``every`` steps, for FutureDD and SB3 models alike."""
+
+    def __init__(self, progress: ProgressFn, total: int, every: int = 100):
+        super().__init__()
+        self.progress, self.total, self.every = progress, total, every
+
+    def _on_training_start(self) -> None:
+        self._start = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        done = self.model.num_timesteps - self._start
+        if done % self.every == 0 or done >= self.total:
+            self.progress(done, self.total)
+        return True

@@ -1,0 +1,109 @@
+"""Every baseline trains a few steps on a tiny masked dataset, evaluates through
+the harness, and survives save/load with identical actions."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from baselines import TD3BC, OfflineSAC, OnlineSAC
+from baselines.offline import OBS_STD_EPS, replay_buffer_from
+from benchmarking import evaluate
+from benchmarking.methods import METHODS, train_method
+
+OFFLINE = [name for name, m in METHODS.items() if m.offline and name not in ("futuredd", "dd", "futuredd_wor")]
+
+
+def _actions(model, observations):
+    return model.predict(observations, deterministic=True)[0]
+
+
+@pytest.mark.parametrize("name", OFFLINE)
+def test_offline_baseline_trains_evaluates_saves_and_loads(name, tiny_hopper, tmp_path):
+    data, env_id, _ = tiny_hopper
+    model = train_method(name, env_id, data, steps=20, seed=0)
+    assert model.num_timesteps == 20
+    result = evaluate(model, env_id, n_episodes=2, seed=5, max_episode_steps=30)
+    assert len(result.returns) == 2 and all(1 <= n <= 30 for n in result.lengths)
+    model.save(tmp_path / name)
+    loaded = type(model).load(tmp_path / name)
+    obs = data.observations[:7]
+    np.testing.assert_array_equal(_actions(model, obs), _actions(loaded, obs))
+    np.testing.assert_allclose(loaded.obs_std, data.observations.std(axis=0) + OBS_STD_EPS)
+
+
+def test_buffer_holds_every_transition_scaled_like_sb3(tiny_hopper):
+    data, env_id, _ = tiny_hopper
+    env = gym.make(env_id)
+    mean, std = data.observations.mean(0), data.observations.std(0) + OBS_STD_EPS
+    buffer = replay_buffer_from(data, env.observation_space, env.action_space, mean, std)
+    assert buffer.size() == data.num_steps
+    last = data.episode_ends[0] - 1  # the first episode's last step: its next observation is the final one
+    np.testing.assert_allclose(buffer.next_observations[last, 0], (data.final_observations[0] - mean) / std)
+    np.testing.assert_allclose(buffer.observations[last + 1, 0], (data.observations[last + 1] - mean) / std)
+    np.testing.assert_allclose(buffer.actions[:, 0], data.actions, atol=1e-6)  # Hopper's actions are in [-1, 1]
+    np.testing.assert_array_equal(buffer.dones[:, 0], data.terminations)  # time-limit truncations bootstrap
+
+
+def test_bc_moves_the_actor_towards_the_data_actions(tiny_hopper):
+    data, env_id, _ = tiny_hopper
+    env = gym.make(env_id)
+    bc = TD3BC(env.observation_space, env.action_space, alpha=0.0, policy_delay=1, seed=0, learning_rate=1e-3)
+    before = np.mean((_actions(bc, data.observations) - data.actions) ** 2)
+    bc.learn(data, 300, progress_bar=False)
+    after = np.mean((_actions(bc, data.observations) - data.actions) ** 2)
+    assert after < 0.5 * before
+    critic = [p.detach().clone() for p in bc.critic.parameters()]
+    bc.learn(data, 5, progress_bar=False)  # BC alone never trains the critics
+    assert all(torch.equal(a, b) for a, b in zip(critic, bc.critic.parameters(), strict=True))
+
+
+def test_td3bc_rejects_bad_alpha_and_data_of_the_wrong_width(tiny_hopper):
+    data, env_id, _ = tiny_hopper
+    env = gym.make(env_id)
+    with pytest.raises(ValueError, match="alpha"):
+        TD3BC(env.observation_space, env.action_space, alpha=-1.0)
+    wide = gym.spaces.Box(-np.inf, np.inf, (data.observations.shape[1] + 1,))
+    with pytest.raises(ValueError, match="expects 10"):
+        OfflineSAC(wide, env.action_space).learn(data, 5, progress_bar=False)
+
+
+def test_load_rejects_another_class_and_a_missing_dir(tiny_hopper, tmp_path):
+    data, env_id, _ = tiny_hopper
+    model = train_method("bc", env_id, data, steps=2, seed=0)
+    model.save(tmp_path / "bc")
+    with pytest.raises(ValueError, match="holds a TD3BC, not a OfflineSAC"):
+        OfflineSAC.load(tmp_path / "bc")
+    with pytest.raises(FileNotFoundError, match="not a saved baseline"):
+        TD3BC.load(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("frame_stack", [1, 4])
+def test_online_sac_trains_on_the_masked_env_and_round_trips(frame_stack, tmp_path):
+    env_id = "pomdp_envs/Hopper-D2-v0"
+    model = OnlineSAC(env_id, frame_stack=frame_stack, seed=0, learning_starts=20, batch_size=32)
+    model.learn(40, progress_bar=False)
+    assert model.num_timesteps == 40
+    assert model.observation_space.shape == (9 * frame_stack,)
+    result = evaluate(model, env_id, n_episodes=2, seed=3, max_episode_steps=20)
+    assert len(result.returns) == 2
+    model.save(tmp_path / "sac")
+    loaded = OnlineSAC.load(tmp_path / "sac")
+    obs = np.random.default_rng(0).normal(size=(3, 9))
+    np.testing.assert_array_equal(_actions(model, obs), _actions(loaded, obs))
+
+
+def test_online_sac_predict_stacks_frames_as_the_training_wrapper_does():
+    env_id = "pomdp_envs/Hopper-D2-v0"
+    model = OnlineSAC(env_id, frame_stack=3, seed=0, learning_starts=10)
+    wrapped = model.env.envs[0]  # FlattenObservation(FrameStackObservation(masked env))
+    plain = gym.make(env_id)
+    stacked, _ = wrapped.reset(seed=11)
+    obs, _ = plain.reset(seed=11)
+    _, state = model.predict(obs, episode_start=np.array([True]))
+    for step in range(4):
+        action = np.full(3, 0.1 * step, dtype=np.float32)
+        stacked, *_ = wrapped.step(action)
+        obs, *_ = plain.step(action)
+        _, state = model.predict(obs, state=state, episode_start=np.array([False]))
+        np.testing.assert_allclose(state.reshape(-1), stacked)
