@@ -11,20 +11,12 @@ else Minari's default. See offline_data/collect.py for what each kind holds.
 from __future__ import annotations
 
 import argparse
-import time
 
-import numpy as np
 import torch
 
-from offline_data.collect import KINDS, collect_kind, dataset_id, default_steps, segments, source_env_id
-from offline_data.minari_write import check_absent, datasets_root, write_dataset
-from offline_data.references import normalized_score, reference_scores
-
-
-def describe(task: str, kind: str, steps: int) -> str:
-    parts = ", ".join(f"{s.name} {100 * s.share:.1f}%" for s in segments(task, kind))
-    return (f"{task} {kind}, about {steps} steps of complete episodes of the full-state {source_env_id(task)}, "
-            f"by offline_data (D4RL's recipe). Acting: {parts}.")
+from offline_data.build import build_datasets, format_built
+from offline_data.collect import KINDS
+from offline_data.minari_write import datasets_root
 
 
 def main(argv=None) -> None:
@@ -46,33 +38,14 @@ def main(argv=None) -> None:
         parser.error("give --steps or --d4rl-sizes, not both")
     torch.set_num_threads(1)
     root = datasets_root(args.root)
-    try:  # fail before collecting anything
-        for kind in args.kinds:
-            check_absent(dataset_id(args.task, kind), root, args.force)
+    try:
+        built = build_datasets(args.task, args.kinds, args.steps, d4rl_sizes=args.d4rl_sizes, root=root,
+                               force=args.force, num_envs=args.num_envs, seed=args.seed,
+                               vector_mode=args.vector_mode, progress=not args.no_progress)
     except FileExistsError as err:
         parser.error(str(err))
-    low, high = reference_scores(args.task)
-    rows, kept = [], {}  # medium and expert episodes, reused by medium-expert (the same episodes by design)
-    for kind in args.kinds:
-        name, steps = dataset_id(args.task, kind), default_steps(args.task, kind, args.steps, args.d4rl_sizes)
-        start = time.perf_counter()
-        halves = [kept.get((k, steps // 2)) for k in ("medium", "expert")]
-        if kind == "medium-expert" and all(h is not None for h in halves):
-            episodes = halves[0] + halves[1]
-        else:
-            episodes = collect_kind(args.task, kind, steps, args.num_envs, args.seed, args.vector_mode,
-                                    progress=not args.no_progress)
-        if kind in ("medium", "expert"):
-            kept[(kind, steps)] = episodes
-        write_dataset(name, episodes, source_env_id(args.task), ref_scores=(low, high), root=root, force=args.force,
-                      algorithm_name=f"SB3 SAC checkpoints ({kind})", description=describe(args.task, kind, steps))
-        mean_return = float(np.mean([ep.episode_return for ep in episodes]))
-        rows.append((name, len(episodes), sum(ep.steps for ep in episodes), mean_return,
-                     normalized_score(args.task, mean_return), time.perf_counter() - start))
     print(f"\nroot: {root}")
-    print(f"{'dataset':<32}{'episodes':>9}{'steps':>10}{'return':>10}{'normalized':>12}{'seconds':>9}")
-    for name, n_ep, n_steps, ret, score, secs in rows:
-        print(f"{name:<32}{n_ep:>9}{n_steps:>10}{ret:>10.1f}{score:>12.1f}{secs:>9.1f}")
+    print(format_built(built))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,140 @@
+"""One benchmark run: train a method on one masked dataset with one seed,
+evaluate it with the harness, and write one JSON file.
+
+A run's file is its record of completion: it is written atomically at the end,
+so a sweep that was cut off resumes by skipping every run whose file exists.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from benchmarking.methods import check_method
+
+#: ``report(run_id, phase, done, total)``: how a run tells the sweep where it is.
+Reporter = Callable[[str, str, int, int], None]
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    method: str
+    task: str  # a base task with datasets, e.g. "Hopper"
+    kind: str  # a dataset kind, e.g. "medium-replay"
+    mask: str  # a pomdp_envs mask preset, e.g. "D2"
+    seed: int
+    steps: int  # gradient steps (offline methods) or env steps (online methods)
+    eval_episodes: int = 10
+    preset: str = "cpu"  # FutureDD's config preset; the baselines have one configuration
+    max_episode_steps: int | None = None  # evaluation episodes' time limit; None: the env's (1000)
+
+    def __post_init__(self):
+        check_method(self.method)
+        from offline_data.collect import check_kind
+
+        check_kind(self.kind)
+        if self.steps < 1 or self.eval_episodes < 1:
+            raise ValueError(f"steps and eval_episodes must be positive; got {self.steps}, {self.eval_episodes}")
+
+    @property
+    def dataset_id(self) -> str:
+        from offline_data.collect import dataset_id
+
+        return dataset_id(self.task, self.kind)
+
+    @property
+    def env_id(self) -> str:
+        return f"pomdp_envs/{self.task}-{self.mask}-v0"
+
+    @property
+    def row(self) -> str:
+        """The table row: dataset and mask, e.g. ``hopper-medium-replay (D2)``."""
+        return f"{self.task.lower()}-{self.kind} ({self.mask})"
+
+    @property
+    def run_id(self) -> str:
+        return f"{self.task.lower()}-{self.kind}-{self.mask}/{self.method}/seed{self.seed}"
+
+    def result_path(self, results_dir: str | Path) -> Path:
+        return Path(results_dir) / f"{self.run_id}.json"
+
+
+def finished(spec: RunSpec, results_dir: str | Path) -> bool:
+    """Whether ``spec`` has a result; a result of another configuration under its name is an error."""
+    from futuredd_agent.checkpoint import read_json
+
+    path = spec.result_path(results_dir)
+    if not path.exists():
+        return False
+    saved = read_json(path).get("spec")
+    if saved != asdict(spec):
+        raise ValueError(f"{path} holds a result of another configuration ({saved}); expected {asdict(spec)}. "
+                         f"Use another results directory, or delete the file to rerun it")
+    return True
+
+
+def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | None = None,
+            report: Reporter | None = None, torch_threads: int = 1) -> dict[str, Any]:
+    """Train and evaluate ``spec``, write its JSON, and return the record."""
+    import torch
+
+    from benchmarking.harness import evaluate
+    from benchmarking.methods import train_method
+    from offline_data.loading import load_masked
+    from offline_data.minari_write import minari_root
+    from offline_data.safe_io import write_json
+
+    torch.set_num_threads(torch_threads)
+    say = (lambda phase, done, total: report(spec.run_id, phase, done, total)) if report else None
+    start = time.perf_counter()
+    data = None
+    if check_method(spec.method).offline:
+        with minari_root(datasets_root):
+            data = load_masked(spec.dataset_id, spec.env_id)
+    model = train_method(spec.method, spec.env_id, data, spec.steps, spec.seed, spec.preset,
+                         progress=(lambda d, t: say("train", d, t)) if say else None)
+    trained = time.perf_counter()
+    # Evaluation seeds depend on the training seed only, so every method meets the same episodes.
+    result = evaluate(model, spec.env_id, spec.eval_episodes, seed=1000 * (spec.seed + 1), ref_scores=data,
+                      max_episode_steps=spec.max_episode_steps,
+                      progress=(lambda d, t: say("evaluate", d, t)) if say else False)
+    end = time.perf_counter()
+    record = {
+        "run_id": spec.run_id,
+        "spec": asdict(spec),
+        "method_label": check_method(spec.method).label,
+        "dataset": None if data is None else {"id": spec.dataset_id, "episodes": data.num_episodes,
+                                              "steps": data.num_steps},
+        "scores": result.to_dict(),
+        "wall_time_s": {"train": trained - start, "evaluate": end - trained, "total": end - start},
+        "git_commit": git_commit(),
+        "machine": machine(torch_threads),
+        "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    write_json(spec.result_path(results_dir), record)
+    return record
+
+
+def git_commit() -> str | None:
+    """HEAD of the checkout the code runs from, with ``-dirty`` when it has uncommitted changes."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("-dirty" if dirty else "")
+
+
+def machine(torch_threads: int) -> dict[str, Any]:
+    return {"host": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
+            "cpu_count": os.cpu_count(), "torch_threads": torch_threads}

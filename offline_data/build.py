@@ -1,0 +1,70 @@
+"""Collect and write a task's datasets in one call: what ``scripts/collect_datasets.py``,
+the benchmark's ``--collect-missing`` and the quickstart use."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from offline_data.collect import collect_kind, dataset_id, default_steps, segments, source_env_id
+from offline_data.minari_write import check_absent, datasets_root, write_dataset
+from offline_data.references import normalized_score, reference_scores
+
+
+@dataclass(frozen=True)
+class BuiltDataset:
+    dataset_id: str
+    episodes: int
+    steps: int
+    mean_return: float
+    normalized: float
+    seconds: float
+
+
+def describe(task: str, kind: str, steps: int) -> str:
+    parts = ", ".join(f"{s.name} {100 * s.share:.1f}%" for s in segments(task, kind))
+    return (f"{task} {kind}, about {steps} steps of complete episodes of the full-state {source_env_id(task)}, "
+            f"by offline_data (D4RL's recipe). Acting: {parts}.")
+
+
+def build_datasets(task: str, kinds: Sequence[str], steps: int | None = None, *, d4rl_sizes: bool = False,
+                   root: str | Path | None = None, force: bool = False, num_envs: int = 16, seed: int = 0,
+                   vector_mode: str = "sync", progress: bool = True) -> list[BuiltDataset]:
+    """Collect each kind and write it as ``pomdp/<task>/<kind>-v0`` under ``root``.
+
+    Every id is checked before anything is collected: an existing one is a
+    ``FileExistsError`` unless ``force``. medium-expert reuses the medium and
+    expert episodes of this call when their sizes match (the same episodes by design).
+    """
+    root = datasets_root(root)
+    for kind in kinds:
+        check_absent(dataset_id(task, kind), root, force)
+    low, high = reference_scores(task)
+    built, kept = [], {}
+    for kind in kinds:
+        name, n_steps = dataset_id(task, kind), default_steps(task, kind, steps, d4rl_sizes)
+        start = time.perf_counter()
+        halves = [kept.get((k, n_steps // 2)) for k in ("medium", "expert")]
+        if kind == "medium-expert" and all(h is not None for h in halves):
+            episodes = halves[0] + halves[1]
+        else:
+            episodes = collect_kind(task, kind, n_steps, num_envs, seed, vector_mode, progress=progress)
+        if kind in ("medium", "expert"):
+            kept[(kind, n_steps)] = episodes
+        write_dataset(name, episodes, source_env_id(task), ref_scores=(low, high), root=root, force=force,
+                      algorithm_name=f"SB3 SAC checkpoints ({kind})", description=describe(task, kind, n_steps))
+        mean_return = float(np.mean([ep.episode_return for ep in episodes]))
+        built.append(BuiltDataset(name, len(episodes), sum(ep.steps for ep in episodes), mean_return,
+                                  normalized_score(task, mean_return), time.perf_counter() - start))
+    return built
+
+
+def format_built(built: Sequence[BuiltDataset]) -> str:
+    lines = [f"{'dataset':<32}{'episodes':>9}{'steps':>10}{'return':>10}{'normalized':>12}{'seconds':>9}"]
+    lines += [f"{b.dataset_id:<32}{b.episodes:>9}{b.steps:>10}{b.mean_return:>10.1f}{b.normalized:>12.1f}"
+              f"{b.seconds:>9.1f}" for b in built]
+    return "\n".join(lines)

@@ -1,0 +1,105 @@
+"""The Figure-2 benchmark: methods x datasets x seeds, each run its own JSON.
+
+    python scripts/benchmark.py --tasks Hopper --kinds medium-replay medium medium-expert \\
+        --methods futuredd dd futuredd_wor td3bc --seeds 0 1 2 --steps 1000 --out results/figure2_cpu
+    python scripts/benchmark.py --out results/figure2_cpu --report-only
+    python scripts/benchmark.py ... --backend ray --ray-address auto   # on a Ray cluster
+
+Finished runs (their JSON exists) are skipped, so an interrupted sweep resumes
+when rerun with the same arguments. The table (table.md) and the bar chart
+(scores.png) are rendered from every result under --out. Datasets are read from
+--root ($MINARI_DATASETS_PATH by default); --collect-missing collects absent ones
+first with scripts/collect_datasets.py's defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from benchmarking.methods import METHODS
+from benchmarking.report import bar_chart, load_results, markdown_table
+from benchmarking.runs import RunSpec
+from benchmarking.sweep import BACKENDS, run_sweep
+from offline_data.collect import KINDS
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--methods", nargs="+", default=["futuredd", "dd", "futuredd_wor", "td3bc"],
+                        choices=list(METHODS))
+    parser.add_argument("--tasks", nargs="+", default=["Hopper"])
+    parser.add_argument("--kinds", nargs="+", default=["medium-replay", "medium", "medium-expert"], choices=KINDS)
+    parser.add_argument("--mask", default="D2", help="pomdp_envs mask preset (F, P, V, D2)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=1000, help="gradient steps of every offline method")
+    parser.add_argument("--online-steps", type=int, default=50_000, help="env steps of the online SAC baselines")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per run")
+    parser.add_argument("--preset", default="cpu", help="FutureDD config preset (cpu or paper)")
+    parser.add_argument("--out", default="runs/benchmark", help="results directory (one JSON per run)")
+    parser.add_argument("--root", default=None, help="Minari datasets root")
+    parser.add_argument("--collect-missing", action="store_true", help="collect absent datasets first")
+    parser.add_argument("--backend", default="local", choices=BACKENDS)
+    parser.add_argument("--workers", type=int, default=2, help="runs at once (local processes or Ray CPUs)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
+    parser.add_argument("--report-only", action="store_true", help="only render the table and plot")
+    parser.add_argument("--no-progress", action="store_true")
+    return parser.parse_args(argv)
+
+
+def specs_from(args: argparse.Namespace) -> list[RunSpec]:
+    return [RunSpec(method, task, kind, args.mask, seed,
+                    args.steps if METHODS[method].offline else args.online_steps, args.episodes, args.preset)
+            for task in args.tasks for kind in args.kinds for method in args.methods for seed in args.seeds]
+
+
+def collect_missing(specs: list[RunSpec], root) -> None:
+    from offline_data.build import build_datasets, format_built
+    from offline_data.minari_write import check_absent
+
+    wanted: dict[str, list[str]] = {}
+    for spec in specs:
+        if not METHODS[spec.method].offline:
+            continue
+        try:
+            check_absent(spec.dataset_id, root, force=False)
+        except FileExistsError:
+            continue
+        kinds = wanted.setdefault(spec.task, [])
+        if spec.kind not in kinds:
+            kinds.append(spec.kind)
+    for task, kinds in wanted.items():
+        print(format_built(build_datasets(task, kinds, root=root)))
+
+
+def render(out: Path) -> str:
+    records = load_results(out)
+    table = markdown_table(records)
+    (out / "table.md").write_text(table + "\n")
+    plot = bar_chart(records, out / "scores.png")
+    return f"{table}\n\ntable: {out / 'table.md'}\nplot: {plot}"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    out = Path(args.out)
+    if not args.report_only:
+        specs = specs_from(args)
+        if args.collect_missing:
+            collect_missing(specs, args.root)
+        start = time.perf_counter()
+        outcome = run_sweep(specs, out, args.root, backend=args.backend, workers=args.workers,
+                            torch_threads=args.threads, ray_address=args.ray_address, progress=not args.no_progress)
+        print(f"{len(outcome.completed)} runs done, {len(outcome.skipped)} skipped (already done), "
+              f"{len(outcome.failed)} failed, in {time.perf_counter() - start:.0f} s")
+        if outcome.failed:
+            print("failed: " + ", ".join(outcome.failed), file=sys.stderr)
+    print(render(out))
+    return 1 if not args.report_only and outcome.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

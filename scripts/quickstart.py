@@ -1,0 +1,89 @@
+"""Quickstart: the whole pipeline, end to end, in a few minutes on 2 CPU cores.
+
+    python scripts/quickstart.py            # about 10 minutes on 2 cores
+    python scripts/quickstart.py --smoke    # a minute: tiny sizes, to check the install (CI runs it)
+
+1. collects a small Hopper medium-expert dataset from the shipped behaviour
+   checkpoints (full state, Minari format, under --out);
+2. trains FutureDD (cpu preset) and Decision Diffuser (cpu preset) on it with the
+   D2 mask (the first two velocity dims removed), one process each;
+3. evaluates both on pomdp_envs/Hopper-D2-v0 with the shared harness;
+4. prints a table of D4RL-normalized scores and writes a bar chart.
+
+It is a short demo run, far below the paper's training budget: its scores say
+that the pipeline works, not how the methods compare (see the README's benchmark).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from benchmarking.report import bar_chart, load_results, markdown_table
+from benchmarking.runs import RunSpec
+from benchmarking.sweep import run_sweep
+from offline_data.build import build_datasets, format_built
+
+TASK, KIND, MASK = "Hopper", "medium-expert", "D2"
+METHODS = ("futuredd", "dd")
+#: (dataset steps, collection envs, gradient steps, evaluation episodes, episode step limit):
+#: a full run and a smoke run. Collection plays at least one whole episode per env.
+SIZES = {"full": (30_000, 16, 1500, 5, None), "smoke": (2_000, 2, 10, 1, 20)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes: checks that everything runs")
+    parser.add_argument("--out", default="runs/quickstart", help="where the dataset, results and plot go")
+    parser.add_argument("--workers", type=int, default=2, help="methods trained at once (one core each)")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    data_steps, num_envs, train_steps, episodes, limit = SIZES["smoke" if args.smoke else "full"]
+    out = Path(args.out)
+    root, results = out / "minari", out / "results"
+    shutil.rmtree(results, ignore_errors=True)  # a demo starts afresh
+    timings = {}
+
+    start = time.perf_counter()
+    print(f"[1/3] collecting {TASK} {KIND} ({data_steps} steps) from the shipped checkpoints")
+    built = build_datasets(TASK, [KIND], data_steps, root=root, force=True, num_envs=num_envs,
+                           progress=not args.no_progress)
+    print(format_built(built))
+    timings["collect"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    print(f"[2/3] training {', '.join(METHODS)} for {train_steps} gradient steps each, then evaluating "
+          f"{episodes} episode(s) on pomdp_envs/{TASK}-{MASK}-v0")
+    specs = [RunSpec(m, TASK, KIND, MASK, seed=0, steps=train_steps, eval_episodes=episodes, max_episode_steps=limit)
+             for m in METHODS]
+    outcome = run_sweep(specs, results, root, workers=args.workers, progress=not args.no_progress)
+    timings["train + evaluate"] = time.perf_counter() - start
+    if outcome.failed:
+        print("failed: " + ", ".join(outcome.failed), file=sys.stderr)
+        return 1
+
+    start = time.perf_counter()
+    records = sorted(load_results(results), key=lambda r: METHODS.index(r["spec"]["method"]))
+    plot = bar_chart(records, out / "scores.png", title=f"quickstart: {TASK} {KIND}, mask {MASK} (short demo run)")
+    timings["report"] = time.perf_counter() - start
+
+    print("\n[3/3] results\n")
+    print(markdown_table(records))
+    for record in records:
+        wall = record["wall_time_s"]
+        print(f"  {record['method_label']}: trained {wall['train']:.0f} s, evaluated {wall['evaluate']:.0f} s, "
+              f"mean return {record['scores']['mean_return']:.1f}")
+    print(f"\nplot: {plot}")
+    print("phases: " + ", ".join(f"{name} {secs:.0f} s" for name, secs in timings.items())
+          + f", total {sum(timings.values()):.0f} s")
+    print(f"\nThis was a short demo run: {train_steps} gradient steps (the paper trains 1M), {data_steps} dataset "
+          f"steps, {episodes} evaluation episode(s) and one seed. It shows the pipeline works; it does not rank "
+          f"the methods. The README's benchmark table has the measured comparison.")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""The benchmark sweep: per-run JSONs, skipping finished runs, the table, the
+plot, and the Ray backend on a local Ray."""
+
+import json
+
+import pytest
+
+from benchmarking.report import load_results, markdown_table
+from benchmarking.runs import RunSpec, finished
+from benchmarking.sweep import run_sweep
+
+
+def _specs(methods=("bc", "td3bc"), seeds=(0,)):
+    return [RunSpec(m, "Hopper", "medium", "D2", seed, steps=3, eval_episodes=2, max_episode_steps=20)
+            for m in methods for seed in seeds]
+
+
+def test_sweep_writes_one_json_per_run_skips_them_on_rerun_and_renders(tiny_hopper, tmp_path):
+    _, _, root = tiny_hopper
+    specs = _specs()
+    outcome = run_sweep(specs, tmp_path, root, workers=2, progress=False)
+    assert not outcome.failed, outcome.failed
+    assert sorted(outcome.completed) == sorted(s.run_id for s in specs)
+    record = json.loads(specs[0].result_path(tmp_path).read_text())
+    assert record["spec"]["method"] == "bc" and record["dataset"]["id"] == "pomdp/hopper/medium-v0"
+    assert len(record["scores"]["returns"]) == 2 and record["wall_time_s"]["total"] > 0
+    assert record["git_commit"] and record["machine"]["torch_threads"] == 1
+    mtime = specs[0].result_path(tmp_path).stat().st_mtime_ns
+
+    again = run_sweep(specs, tmp_path, root, workers=2, progress=False)
+    assert sorted(again.skipped) == sorted(s.run_id for s in specs) and not again.completed
+    assert specs[0].result_path(tmp_path).stat().st_mtime_ns == mtime
+
+    table = markdown_table(load_results(tmp_path)).splitlines()
+    assert table[0] == "| dataset | TD3+BC | BC |"
+    assert table[2].startswith("| hopper-medium (D2) | ") and table[2].count("**") == 2
+
+
+def test_a_result_of_another_configuration_is_a_clear_error(tiny_hopper, tmp_path):
+    spec = _specs(("bc",))[0]
+    path = spec.result_path(tmp_path)
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({"spec": {**spec.__dict__, "steps": 999}}))
+    with pytest.raises(ValueError, match="another configuration"):
+        finished(spec, tmp_path)
+
+
+def test_a_failed_run_is_reported_and_the_others_finish(tiny_hopper, tmp_path):
+    _, _, root = tiny_hopper
+    good = _specs(("bc",))[0]
+    missing = RunSpec("bc", "Hopper", "expert", "D2", 0, steps=3, eval_episodes=1, max_episode_steps=5)
+    outcome = run_sweep([good, missing], tmp_path, root, workers=1, progress=False)
+    assert outcome.completed == [good.run_id]
+    assert "pomdp/hopper/expert-v0" in outcome.failed[missing.run_id]
+
+
+def test_table_bolds_the_best_mean_and_reports_mean_and_std_over_seeds():
+    def record(method, seed, score):
+        spec = RunSpec(method, "Hopper", "medium", "D2", seed, steps=1)
+        return {"spec": spec.__dict__, "scores": {"mean_normalized": score}}
+
+    records = [record("dd", 0, 10.0), record("dd", 1, 20.0), record("futuredd", 0, 30.0), record("futuredd", 1, 40.0)]
+    lines = markdown_table(records).splitlines()
+    assert lines[0] == "| dataset | FutureDD | DD |"
+    assert lines[2] == "| hopper-medium (D2) | **35.0 ± 5.0** | 15.0 ± 5.0 |"
+
+
+def test_ray_backend_runs_a_tiny_sweep_on_a_local_ray(tiny_hopper, tmp_path):
+    pytest.importorskip("ray")
+    _, _, root = tiny_hopper
+    specs = _specs(("bc",), seeds=(0, 1))
+    outcome = run_sweep(specs, tmp_path, root, backend="ray", workers=2, progress=False)
+    assert not outcome.failed, outcome.failed
+    assert all(finished(s, tmp_path) for s in specs)
