@@ -33,7 +33,7 @@ def describe(task: str, kind: str, steps: int) -> str:
 
 def build_datasets(task: str, kinds: Sequence[str], steps: int | None = None, *, d4rl_sizes: bool = False,
                    root: str | Path | None = None, force: bool = False, num_envs: int = 16, seed: int = 0,
-                   vector_mode: str = "sync", progress: bool = True) -> list[BuiltDataset]:
+                   vector_mode: str = "sync", workers: int = 1, progress: bool = True) -> list[BuiltDataset]:
     """Collect each kind and write it as ``pomdp/<task>/<kind>-v0`` under ``root``.
 
     Every id is checked before anything is collected: an existing one is a
@@ -52,7 +52,8 @@ def build_datasets(task: str, kinds: Sequence[str], steps: int | None = None, *,
         if kind == "medium-expert" and all(h is not None for h in halves):
             episodes = halves[0] + halves[1]
         else:
-            episodes = collect_kind(task, kind, n_steps, num_envs, seed, vector_mode, progress=progress)
+            episodes = collect_kind(task, kind, n_steps, num_envs, seed, vector_mode, progress=progress,
+                                    workers=workers)
         if kind in ("medium", "expert"):
             kept[(kind, n_steps)] = episodes
         write_dataset(name, episodes, source_env_id(task), ref_scores=(low, high), root=root, force=force,

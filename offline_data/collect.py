@@ -163,24 +163,78 @@ def one_torch_thread() -> Iterator[None]:
 
 
 def collect_kind(task: str, kind: str, steps: int, num_envs: int = 16, seed: int = 0, mode: str = "sync",
-                 progress: bool = True, max_episode_steps: int | None = None) -> list[Episode]:
+                 progress: bool = True, max_episode_steps: int | None = None, workers: int = 1) -> list[Episode]:
     """The episodes of one dataset kind, about ``steps`` steps in all (see ``collect_episodes``).
 
     medium-expert collects medium and expert with their own seeds, so that its
     episodes are exactly those of the medium and expert datasets of half its size.
+    ``workers`` > 1 splits every segment's steps over that many processes, each
+    with its own vector env of ``num_envs // workers`` sub-envs and its own seed
+    stream: the episodes depend on ``workers``, and are the same for the same value.
     """
     if kind == "medium-expert":
         return [ep for k in ("medium", "expert")
-                for ep in collect_kind(task, k, steps // 2, num_envs, seed, mode, progress, max_episode_steps)]
+                for ep in collect_kind(task, k, steps // 2, num_envs, seed, mode, progress, max_episode_steps,
+                                       workers)]
+    if workers < 1:
+        raise ValueError(f"workers must be positive; got {workers}")
+    if workers == 1:
+        return _collect(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps)
+    return _collect_in_processes(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps, workers)
+
+
+def _collect(task: str, kind: str, steps: int, num_envs: int, seed: int, mode: str, progress,
+             max_episode_steps: int | None, part: int | None = None) -> list[Episode]:
     parts = segments(task, kind)
     envs = make_vector_env(source_env_id(task), num_envs, mode, max_episode_steps)
     with closing(envs), one_torch_thread():
         episodes: list[Episode] = []
         for index, segment in enumerate(parts):
-            key = (seed, _KIND_CODES[kind], index)
+            key = (seed, _KIND_CODES[kind], index) + (() if part is None else (part,))
             policy = make_policy(segment, envs.single_observation_space, envs.single_action_space,
                                  int(np.random.default_rng(key).integers(2**31 - 1)))
             budget = max(1, round(steps * segment.share))
             desc = f"{task} {kind}" + (f" [{segment.name}]" if len(parts) > 1 else "")
             episodes += collect_episodes(envs, policy, budget, episode_seeds(*key), progress, desc)
         return episodes
+
+
+_steps_done = None  # a worker's shared step counter (set by _init_worker)
+
+
+def _init_worker(counter) -> None:
+    global _steps_done
+    _steps_done = counter
+
+
+def _count(new: int) -> None:
+    with _steps_done.get_lock():
+        _steps_done.value += new
+
+
+def _collect_part(task, kind, steps, num_envs, seed, mode, max_episode_steps, part) -> list[Episode]:
+    return _collect(task, kind, steps, num_envs, seed, mode, _count, max_episode_steps, part)
+
+
+def _collect_in_processes(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps,
+                          workers) -> list[Episode]:
+    """One process per worker (forked where the OS allows: no re-import), episodes in part order."""
+    import multiprocessing as mp
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm.auto import tqdm
+
+    context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    counter = context.Value("q", 0)
+    share, envs_each = -(-steps // workers), max(1, num_envs // workers)
+    jobs = [(task, kind, share, envs_each, seed, mode, max_episode_steps, part) for part in range(workers)]
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(counter,)) as pool, \
+            tqdm(total=share * workers, desc=f"{task} {kind} ({workers} processes)", unit="step",
+                 disable=not progress, smoothing=0.05) as bar:
+        futures = [pool.submit(_collect_part, *job) for job in jobs]
+        while not all(f.done() for f in futures):
+            time.sleep(0.2)
+            bar.update(counter.value - bar.n)
+        bar.update(counter.value - bar.n)
+        return [episode for future in futures for episode in future.result()]

@@ -70,14 +70,14 @@ def make_vector_env(env_id: str, num_envs: int, mode: str = "sync",
 
 
 def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, seeds: Iterator[int],
-                     progress: bool = True, desc: str = "collect") -> list[Episode]:
+                     progress: bool | Callable[[int], None] = True, desc: str = "collect") -> list[Episode]:
     """Complete episodes, in the order they started, with at least ``steps`` steps in all.
 
     A new episode starts only while the finished and running episodes hold fewer
     than ``steps`` steps; the episodes running then are played to their end, so
     the total overshoots ``steps`` by less than ``num_envs`` episodes. Sub-envs
     that are not needed any more keep stepping (a vector env steps all of them)
-    and their data is dropped.
+    and their data is dropped. ``progress`` is a bar, or a function given each step's count of new steps.
     """
     if steps <= 0:
         raise ValueError(f"steps must be positive; got {steps}")
@@ -103,7 +103,8 @@ def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, see
 
     obs, _ = envs.reset(seed=slot_seed)
     obs_buf[:, 0] = obs
-    bar = tqdm(total=steps, desc=desc, unit="step", disable=not progress, smoothing=0.05)
+    bar = tqdm(total=steps, desc=desc, unit="step", disable=progress is not True, smoothing=0.05)
+    report = progress if callable(progress) else None
     while active.any():
         actions = policy(obs)
         obs, rewards, terminations, truncations, _ = envs.step(actions)
@@ -113,7 +114,10 @@ def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, see
         trunc_buf[rows, t] = truncations
         t += 1
         obs_buf[rows, t] = obs
-        bar.update(min(int(active.sum()), max(steps - bar.n, 0)))
+        new = min(int(active.sum()), max(steps - bar.n, 0))
+        bar.update(new)
+        if report:
+            report(new)
         ended = terminations | truncations
         if not ended.any():
             continue

@@ -7,8 +7,9 @@ Each side collects about ``--steps`` steps and writes an hdf5 dataset into a
 temporary root; steps/s counts collection and writing together, and each is
 also timed alone. Minari's side steps one env with the actor on one observation
 at a time (its DataCollector wraps a single env); ours steps a vector env with
-one batched forward per step. A third row replays our episodes' actions on one
-bare env: no collector in one process can beat it, so it bounds the ratio.
+one batched forward per step, in one process and (``--workers``, default one per
+core) in several, each with its own vector env. The last row replays our
+episodes' actions on one bare env: no collector in one process can beat it.
 """
 
 from __future__ import annotations
@@ -53,9 +54,11 @@ def bench_minari(task: str, kind: str, steps: int, seed: int, root: Path) -> dic
             "collect_s": collected - start, "write_s": written - collected}
 
 
-def bench_ours(task: str, kind: str, steps: int, seed: int, num_envs: int, mode: str, root: Path) -> tuple[dict, list]:
+def bench_ours(task: str, kind: str, steps: int, seed: int, num_envs: int, mode: str, root: Path,
+               workers: int = 1) -> tuple[dict, list]:
     start = time.perf_counter()
-    episodes = collect_kind(task, kind, steps, num_envs=num_envs, seed=seed, mode=mode, progress=False)
+    episodes = collect_kind(task, kind, steps, num_envs=num_envs, seed=seed, mode=mode, progress=False,
+                            workers=workers)
     collected = time.perf_counter()
     write_dataset(dataset_id(task, kind), episodes, source_env_id(task), ref_scores=reference_scores(task), root=root)
     written = time.perf_counter()
@@ -83,6 +86,8 @@ def main(argv=None) -> None:
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--vector-mode", default="sync", choices=["sync", "async"],
                         help="async (one process per env) pays off only with free cores")
+    parser.add_argument("--workers", type=int, default=os.cpu_count(),
+                        help="processes of the multi-process row (default: one per core)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/bench/collect.json")
     args = parser.parse_args(argv)
@@ -92,23 +97,33 @@ def main(argv=None) -> None:
         results["minari_datacollector"] = bench_minari(args.task, args.kind, args.steps, args.seed, Path(tmp) / "m")
         results["ours"], episodes = bench_ours(args.task, args.kind, args.steps, args.seed, args.num_envs,
                                                args.vector_mode, Path(tmp) / "o")
+        if args.workers > 1:
+            results[f"ours_{args.workers}_processes"], _ = bench_ours(
+                args.task, args.kind, args.steps, args.seed, args.num_envs, args.vector_mode, Path(tmp) / "p",
+                args.workers)
     results["env_only_ceiling"] = bench_env_only(args.task, episodes)
     for row in results.values():
         row["total_s"] = row["collect_s"] + row["write_s"]
         row["steps_per_s"] = row["steps"] / row["total_s"]
         row["collect_steps_per_s"] = row["steps"] / row["collect_s"]
     ratio = results["ours"]["steps_per_s"] / results["minari_datacollector"]["steps_per_s"]
+    parallel = f"ours_{args.workers}_processes"
+    parallel_ratio = (results[parallel]["steps_per_s"] / results["minari_datacollector"]["steps_per_s"]
+                      if parallel in results else None)
     collect_ratio = results["ours"]["collect_steps_per_s"] / results["minari_datacollector"]["collect_steps_per_s"]
     print(f"{'collector':<22}{'steps':>8}{'episodes':>10}{'collect s':>11}{'write s':>9}{'steps/s':>10}")
     for name, row in results.items():
         print(f"{name:<22}{row['steps']:>8}{row['episodes']:>10}{row['collect_s']:>11.2f}{row['write_s']:>9.2f}"
               f"{row['steps_per_s']:>10.0f}")
     ceiling = results["env_only_ceiling"]["steps_per_s"] / results["minari_datacollector"]["steps_per_s"]
+    if parallel_ratio is not None:
+        print(f"ratio ours with {args.workers} processes/minari: {parallel_ratio:.1f}x")
     print(f"ratio ours/minari: {ratio:.1f}x (collection alone {collect_ratio:.1f}x); "
           f"bare env stepping (one process, no policy, no storage) would be {ceiling:.1f}x")
     report = {"task": args.task, "kind": args.kind, "num_envs": args.num_envs, "vector_mode": args.vector_mode,
               "torch_threads": 1,
-              "results": results, "ratio": ratio, "collect_ratio": collect_ratio, "env_only_ratio": ceiling,
+              "results": results, "ratio": ratio, "workers": args.workers, "parallel_ratio": parallel_ratio,
+              "collect_ratio": collect_ratio, "env_only_ratio": ceiling,
               "cpu_count": os.cpu_count(), "numpy": np.__version__}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -51,9 +51,10 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def specs_from(args: argparse.Namespace) -> list[RunSpec]:
+    """Seed-major order: a sweep cut off early still has every cell, with fewer seeds."""
     return [RunSpec(method, task, kind, args.mask, seed,
                     args.steps if METHODS[method].offline else args.online_steps, args.episodes, args.preset)
-            for task in args.tasks for kind in args.kinds for method in args.methods for seed in args.seeds]
+            for seed in args.seeds for task in args.tasks for kind in args.kinds for method in args.methods]
 
 
 def collect_missing(specs: list[RunSpec], root) -> None:

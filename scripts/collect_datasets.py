@@ -29,6 +29,8 @@ def main(argv=None) -> None:
                         help="D4RL's sizes: 1M steps, 2M for medium-expert, medium's training steps for medium-replay")
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--vector-mode", default="sync", choices=["sync", "async"])
+    parser.add_argument("--workers", type=int, default=1,
+                        help="collection processes (one per core); the episodes depend on this number")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--root", default=None, help="datasets root (default: $MINARI_DATASETS_PATH or ~/.minari)")
     parser.add_argument("--force", action="store_true", help="replace datasets that already exist")
@@ -41,7 +43,7 @@ def main(argv=None) -> None:
     try:
         built = build_datasets(args.task, args.kinds, args.steps, d4rl_sizes=args.d4rl_sizes, root=root,
                                force=args.force, num_envs=args.num_envs, seed=args.seed,
-                               vector_mode=args.vector_mode, progress=not args.no_progress)
+                               vector_mode=args.vector_mode, workers=args.workers, progress=not args.no_progress)
     except FileExistsError as err:
         parser.error(str(err))
     print(f"\nroot: {root}")

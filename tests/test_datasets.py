@@ -332,3 +332,16 @@ def test_hosted_hopper_medium_loads_masked(monkeypatch):
     data = load_masked("mujoco/hopper/medium-v0", MASKED_ID)
     assert data.observations.shape[1] == len(pomdp_envs.get_mask(MASKED_ID).kept)
     assert data.num_steps >= 100_000 and data.truncations.any()
+
+
+def test_worker_processes_give_reproducible_distinct_episodes():
+    first = collect_kind(TASK, "medium", steps=160, num_envs=4, seed=2, progress=False, max_episode_steps=40,
+                         workers=2)
+    again = collect_kind(TASK, "medium", steps=160, num_envs=4, seed=2, progress=False, max_episode_steps=40,
+                         workers=2)
+    assert [e.seed for e in first] == [e.seed for e in again]
+    assert all(np.array_equal(a.actions, b.actions) for a, b in zip(first, again, strict=True))
+    assert len({e.seed for e in first}) == len(first)  # the parts draw from different seed streams
+    assert sum(e.steps for e in first) >= 160
+    replayed = replay(ENV_ID, first[-1].seed, first[-1].actions)  # an episode of the second process replays alone
+    np.testing.assert_allclose(replayed[1], first[-1].rewards)
