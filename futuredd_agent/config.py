@@ -56,9 +56,11 @@ class FutureDDConfig:
     batch_size: int = 64
     learning_rate: float = 2e-4
     grad_clip: float = 1.0
+    # EMA of the weights, which planning uses. Every step from step 200: a time constant of 200 steps, which suits
+    # runs of a few thousand steps (DD's every-10-from-2000, kept by the paper preset, would lag them by 2000 steps).
     ema_decay: float = 0.995
-    ema_every: int = 10
-    ema_start: int = 500
+    ema_every: int = 1
+    ema_start: int = 200
     checkpoint_every: int = 1000
 
     def __post_init__(self):
