@@ -86,7 +86,12 @@ class OnlineSAC(SAC):
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None) -> OnlineSAC:
+        """With ``env`` (the plain masked env, unstacked), check its observation size."""
         meta, observation_space, action_space = read_baseline(path, cls.__name__)
+        frame = observation_space.shape[0] // meta["frame_stack"]
+        if env is not None and env.observation_space.shape != (frame,):
+            raise ValueError(f"the env's observation space {env.observation_space} does not match the checkpoint's "
+                             f"frames of {frame} dims")
         model = cls(meta["env_id"], meta["frame_stack"], seed=meta["seed"], device=device,
                     _spaces=(observation_space, action_space), **meta["kwargs"])
         load_weights(model, path)

@@ -14,7 +14,7 @@ import numpy as np
 from benchmarking.methods import METHODS
 
 #: The paper's row order within an env.
-KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2}
+KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2, "online": 3}
 
 
 def load_results(results_dir: str | Path) -> list[dict]:

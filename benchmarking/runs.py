@@ -22,13 +22,15 @@ from benchmarking.methods import check_method
 #: ``report(run_id, phase, done, total)``: how a run tells the sweep where it is.
 Reporter = Callable[[str, str, int, int], None]
 REPO_ROOT = Path(__file__).resolve().parent.parent
+#: The "dataset kind" of online methods: they learn on the masked env and form a row of their own.
+ONLINE = "online"
 
 
 @dataclass(frozen=True)
 class RunSpec:
     method: str
     task: str  # a base task with datasets, e.g. "Hopper"
-    kind: str  # a dataset kind, e.g. "medium-replay"
+    kind: str  # a dataset kind, e.g. "medium-replay"; ONLINE for methods that learn on the env
     mask: str  # a pomdp_envs mask preset, e.g. "D2"
     seed: int
     steps: int  # gradient steps (offline methods) or env steps (online methods)
@@ -37,10 +39,14 @@ class RunSpec:
     max_episode_steps: int | None = None  # evaluation episodes' time limit; None: the env's (1000)
 
     def __post_init__(self):
-        check_method(self.method)
+        offline = check_method(self.method).offline
         from offline_data.collect import check_kind
 
-        check_kind(self.kind)
+        if offline:
+            check_kind(self.kind)
+        elif self.kind != ONLINE:
+            raise ValueError(f"{self.method} learns online, without a dataset: its kind must be {ONLINE!r}, "
+                             f"not {self.kind!r}")
         if self.steps < 1 or self.eval_episodes < 1:
             raise ValueError(f"steps and eval_episodes must be positive; got {self.steps}, {self.eval_episodes}")
 
@@ -82,8 +88,11 @@ def finished(spec: RunSpec, results_dir: str | Path) -> bool:
 
 
 def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | None = None,
-            report: Reporter | None = None, torch_threads: int = 1) -> dict[str, Any]:
-    """Train and evaluate ``spec``, write its JSON, and return the record."""
+            report: Reporter | None = None, torch_threads: int = 1, commit: str | None = None) -> dict[str, Any]:
+    """Train and evaluate ``spec``, write its JSON, and return the record.
+
+    ``commit``: the code's git commit, taken by the sweep when it starts (by default, HEAD now).
+    """
     import torch
 
     from benchmarking.harness import evaluate
@@ -115,7 +124,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
                                               "steps": data.num_steps},
         "scores": result.to_dict(),
         "wall_time_s": {"train": trained - start, "evaluate": end - trained, "total": end - start},
-        "git_commit": git_commit(),
+        "git_commit": commit or git_commit(),
         "machine": machine(torch_threads),
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from benchmarking.runs import RunSpec, finished, run_one
+from benchmarking.runs import RunSpec, finished, git_commit, run_one
 
 BACKENDS = ("local", "ray")
 
@@ -40,9 +40,9 @@ class _QueueReporter:
         self.q.put((run_id, phase, done, total))
 
 
-def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads: int):
+def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads: int, commit: str | None):
     try:
-        run_one(spec, results_dir, datasets_root, _QueueReporter(q), torch_threads)
+        run_one(spec, results_dir, datasets_root, _QueueReporter(q), torch_threads, commit)
         return spec.run_id, None
     except Exception:  # noqa: BLE001 - a failed run must not end the sweep; it is reported
         return spec.run_id, traceback.format_exc()
@@ -68,15 +68,18 @@ def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: 
     with display:
         if todo:
             runner = _run_on_ray if backend == "ray" else _run_locally
-            runner(todo, results_dir, datasets_root, workers, torch_threads, ray_address, display, outcome)
+            # The commit is taken now: the checkout may move on while the sweep runs.
+            jobs = [(spec, results_dir, datasets_root, torch_threads, git_commit()) for spec in todo]
+            runner(jobs, workers, torch_threads, ray_address, display, outcome)
     return outcome
 
 
-def _run_locally(todo, results_dir, datasets_root, workers, torch_threads, ray_address, display, outcome):
+def _run_locally(jobs, workers, torch_threads, ray_address, display, outcome):
     context = mp.get_context("spawn")  # fresh interpreters: no forked torch or MuJoCo state
     with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
         q = manager.Queue()
-        pending = {pool.submit(_run_safely, spec, results_dir, datasets_root, q, torch_threads) for spec in todo}
+        pending = {pool.submit(_run_safely, spec, out, root, q, threads, commit)
+                   for spec, out, root, threads, commit in jobs}
         while pending:
             done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
             display.drain(q)
@@ -85,7 +88,7 @@ def _run_locally(todo, results_dir, datasets_root, workers, torch_threads, ray_a
         display.drain(q)
 
 
-def _run_on_ray(todo, results_dir, datasets_root, workers, torch_threads, ray_address, display, outcome):
+def _run_on_ray(jobs, workers, torch_threads, ray_address, display, outcome):
     """Each run is a Ray task of ``torch_threads`` CPUs; ``ray_address`` None starts a local Ray."""
     import ray
     from ray.util.queue import Queue
@@ -99,7 +102,7 @@ def _run_on_ray(todo, results_dir, datasets_root, workers, torch_threads, ray_ad
     try:
         q = Queue()
         task = ray.remote(num_cpus=torch_threads)(_run_safely)
-        pending = [task.remote(spec, results_dir, datasets_root, q, torch_threads) for spec in todo]
+        pending = [task.remote(spec, out, root, q, threads, commit) for spec, out, root, threads, commit in jobs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
             display.drain(q)

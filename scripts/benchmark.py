@@ -21,7 +21,7 @@ from pathlib import Path
 
 from benchmarking.methods import METHODS
 from benchmarking.report import bar_chart, load_results, markdown_table
-from benchmarking.runs import RunSpec
+from benchmarking.runs import ONLINE, RunSpec
 from benchmarking.sweep import BACKENDS, run_sweep
 from offline_data.collect import KINDS
 
@@ -51,10 +51,18 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def specs_from(args: argparse.Namespace) -> list[RunSpec]:
-    """Seed-major order: a sweep cut off early still has every cell, with fewer seeds."""
-    return [RunSpec(method, task, kind, args.mask, seed,
-                    args.steps if METHODS[method].offline else args.online_steps, args.episodes, args.preset)
-            for seed in args.seeds for task in args.tasks for kind in args.kinds for method in args.methods]
+    """Seed-major order: a sweep cut off early still has every cell, with fewer seeds. Online methods
+    use no dataset: one run per task and seed, in a row of their own."""
+    offline = [m for m in args.methods if METHODS[m].offline]
+    online = [m for m in args.methods if not METHODS[m].offline]
+    specs = []
+    for seed in args.seeds:
+        for task in args.tasks:
+            specs += [RunSpec(m, task, kind, args.mask, seed, args.steps, args.episodes, args.preset)
+                      for kind in args.kinds for m in offline]
+            specs += [RunSpec(m, task, ONLINE, args.mask, seed, args.online_steps, args.episodes, args.preset)
+                      for m in online]
+    return specs
 
 
 def collect_missing(specs: list[RunSpec], root) -> None:

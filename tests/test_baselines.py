@@ -88,7 +88,9 @@ def test_online_sac_trains_on_the_masked_env_and_round_trips(frame_stack, tmp_pa
     result = evaluate(model, env_id, n_episodes=2, seed=3, max_episode_steps=20)
     assert len(result.returns) == 2
     model.save(tmp_path / "sac")
-    loaded = OnlineSAC.load(tmp_path / "sac")
+    loaded = OnlineSAC.load(tmp_path / "sac", env=gym.make(env_id))
+    with pytest.raises(ValueError, match="does not match"):
+        OnlineSAC.load(tmp_path / "sac", env=gym.make("Hopper-v5"))
     obs = np.random.default_rng(0).normal(size=(3, 9))
     np.testing.assert_array_equal(_actions(model, obs), _actions(loaded, obs))
 

@@ -6,7 +6,7 @@ import json
 import pytest
 
 from benchmarking.report import load_results, markdown_table
-from benchmarking.runs import RunSpec, finished
+from benchmarking.runs import ONLINE, RunSpec, finished
 from benchmarking.sweep import run_sweep
 
 
@@ -48,10 +48,32 @@ def test_a_result_of_another_configuration_is_a_clear_error(tiny_hopper, tmp_pat
 def test_a_failed_run_is_reported_and_the_others_finish(tiny_hopper, tmp_path):
     _, _, root = tiny_hopper
     good = _specs(("bc",))[0]
+    online = RunSpec("sac_online", "Hopper", ONLINE, "D2", 0, steps=30, eval_episodes=1, max_episode_steps=5)
     missing = RunSpec("bc", "Hopper", "expert", "D2", 0, steps=3, eval_episodes=1, max_episode_steps=5)
-    outcome = run_sweep([good, missing], tmp_path, root, workers=1, progress=False)
-    assert outcome.completed == [good.run_id]
+    outcome = run_sweep([good, online, missing], tmp_path, root, workers=1, progress=False)
+    assert outcome.completed == [good.run_id, online.run_id]
     assert "pomdp/hopper/expert-v0" in outcome.failed[missing.run_id]
+    assert json.loads(online.result_path(tmp_path).read_text())["dataset"] is None
+    rows = markdown_table(load_results(tmp_path)).splitlines()
+    assert rows[2].startswith("| hopper-medium (D2) |") and rows[3].startswith("| hopper-online (D2) | – |")
+
+
+def test_online_methods_take_no_dataset_and_get_one_run_per_seed():
+    with pytest.raises(ValueError, match="learns online"):
+        RunSpec("sac_online", "Hopper", "medium", "D2", 0, steps=10)
+    with pytest.raises(ValueError, match="unknown dataset kind"):
+        RunSpec("td3bc", "Hopper", ONLINE, "D2", 0, steps=10)
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "benchmark.py"
+    spec = importlib.util.spec_from_file_location("benchmark_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    specs = script.specs_from(script.parse_args(["--methods", "dd", "sac_online", "--seeds", "0", "1"]))
+    assert [(s.method, s.kind, s.seed) for s in specs if s.seed == 0] == [
+        ("dd", "medium-replay", 0), ("dd", "medium", 0), ("dd", "medium-expert", 0), ("sac_online", ONLINE, 0)]
+    assert len(specs) == 8
 
 
 def test_table_bolds_the_best_mean_and_reports_mean_and_std_over_seeds():
