@@ -98,6 +98,17 @@ def train_method(name: str, env_id: str, dataset, steps: int, seed: int, preset:
     return model
 
 
+def model_config(model) -> dict[str, Any]:
+    """What a run's JSON records as its configuration: FutureDD's full config, or a baseline's
+    constructor arguments (on top of its class's defaults)."""
+    if hasattr(model, "config") and hasattr(model.config, "to_dict"):
+        return {"class": type(model).__name__, "variant": model.variant, **model.config.to_dict()}
+    saved = model._saved_kwargs() if hasattr(model, "_saved_kwargs") else dict(model._constructor_kwargs)
+    return {"class": type(model).__name__, "batch_size": model.batch_size, "learning_rate": model.learning_rate,
+            "gamma": model.gamma, **({"frame_stack": model.frame_stack} if hasattr(model, "frame_stack") else {}),
+            **saved}
+
+
 class ProgressCallback(BaseCallback):
     """Reports ``progress(done, total)`` every ``every`` steps, for FutureDD and SB3 models alike."""
 

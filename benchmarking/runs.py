@@ -96,7 +96,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     import torch
 
     from benchmarking.harness import evaluate
-    from benchmarking.methods import train_method
+    from benchmarking.methods import model_config, train_method
     from offline_data.loading import load_masked
     from offline_data.minari_write import minari_root
     from offline_data.safe_io import write_json
@@ -120,6 +120,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
         "run_id": spec.run_id,
         "spec": asdict(spec),
         "method_label": check_method(spec.method).label,
+        "config": model_config(model),
         "dataset": None if data is None else {"id": spec.dataset_id, "episodes": data.num_episodes,
                                               "steps": data.num_steps},
         "scores": result.to_dict(),

@@ -25,6 +25,7 @@ def test_sweep_writes_one_json_per_run_skips_them_on_rerun_and_renders(tiny_hopp
     assert record["spec"]["method"] == "bc" and record["dataset"]["id"] == "pomdp/hopper/medium-v0"
     assert len(record["scores"]["returns"]) == 2 and record["wall_time_s"]["total"] > 0
     assert record["git_commit"] and record["machine"]["torch_threads"] == 1
+    assert record["config"]["class"] == "TD3BC" and record["config"]["alpha"] == 0.0
     mtime = specs[0].result_path(tmp_path).stat().st_mtime_ns
 
     again = run_sweep(specs, tmp_path, root, workers=2, progress=False)
