@@ -29,9 +29,9 @@ from offline_data.build import build_datasets, format_built
 
 TASK, KIND, MASK = "Hopper", "medium-expert", "D2"
 METHODS = ("futuredd", "dd")
-#: (dataset steps, collection envs, gradient steps, evaluation episodes, episode step limit):
-#: a full run and a smoke run. Collection plays at least one whole episode per env.
-SIZES = {"full": (30_000, 16, 1500, 5, None), "smoke": (2_000, 2, 10, 1, 20)}
+#: (steps of each half of medium-expert, collection envs, gradient steps, evaluation episodes, episode step
+#: limit): a full run and a smoke run. Collection plays at least one whole episode per env.
+SIZES = {"full": (30_000, 16, 1500, 5, None), "smoke": (1_000, 2, 10, 1, 20)}
 
 
 def main(argv=None) -> int:
@@ -48,7 +48,8 @@ def main(argv=None) -> int:
     timings = {}
 
     start = time.perf_counter()
-    print(f"[1/3] collecting {TASK} {KIND} ({data_steps} steps) from the shipped checkpoints")
+    print(f"[1/3] collecting {TASK} {KIND} ({data_steps} medium + {data_steps} expert steps) from the shipped "
+          f"checkpoints")
     built = build_datasets(TASK, [KIND], data_steps, root=root, force=True, num_envs=num_envs,
                            progress=not args.no_progress)
     print(format_built(built))
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
     print(f"\nplot: {plot}")
     print("phases: " + ", ".join(f"{name} {secs:.0f} s" for name, secs in timings.items())
           + f", total {sum(timings.values()):.0f} s")
-    print(f"\nThis was a short demo run: {train_steps} gradient steps (the paper trains 1M), {data_steps} dataset "
+    print(f"\nThis was a short demo run: {train_steps} gradient steps (the paper trains 1M), {built[0].steps} dataset "
           f"steps, {episodes} evaluation episode(s) and one seed. It shows the pipeline works; it does not rank "
           f"the methods. The README's benchmark table has the measured comparison.")
     return 0
