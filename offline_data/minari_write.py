@@ -31,9 +31,10 @@ AUTHOR = "futuredd offline_data"
 
 
 def datasets_root(root: str | os.PathLike | None = None) -> Path:
-    """``root``, else ``$MINARI_DATASETS_PATH``, else Minari's default (~/.minari/datasets)."""
+    """``root``, else ``$MINARI_DATASETS_PATH``, else Minari's default (~/.minari/datasets), as an
+    absolute path: Minari joins a relative root onto itself."""
     if root is not None:
-        return Path(root)
+        return Path(root).resolve()
     with minari_root(None):
         return Path(get_dataset_path())
 
@@ -43,7 +44,7 @@ def minari_root(root: str | os.PathLike | None) -> Iterator[None]:
     """Point Minari (which reads MINARI_DATASETS_PATH at each call) at ``root`` for a while."""
     old = os.environ.get("MINARI_DATASETS_PATH")
     if root is not None:
-        os.environ["MINARI_DATASETS_PATH"] = str(root)
+        os.environ["MINARI_DATASETS_PATH"] = str(Path(root).resolve())
     try:
         yield
     finally:
