@@ -11,11 +11,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import Logger
 from tqdm.auto import tqdm
 
 from baselines.persistence import load_weights, read_baseline, save_baseline
+from futuredd_agent.agent import init_callback
 from offline_data.loading import MaskedDataset, load_masked
 
 #: std floor of observation normalization, as TD3+BC's code uses.
@@ -84,7 +84,7 @@ class OfflineAlgorithm:
             self.obs_std = data.observations.std(axis=0) + OBS_STD_EPS
         self.replay_buffer = replay_buffer_from(data, self.observation_space, self.action_space,
                                                 self.obs_mean, self.obs_std, self.device)
-        callback = self._offline_callback(callback)
+        callback = init_callback(self, callback)
         callback.on_training_start(locals(), globals())
         bar = tqdm(total=total_steps, desc=f"{type(self).__name__}.learn", unit="step", disable=not progress_bar)
         for step in range(1, total_steps + 1):
@@ -101,16 +101,6 @@ class OfflineAlgorithm:
         callback.on_training_end()
         self.replay_buffer = None  # the dataset is not part of the model
         return self
-
-    def _offline_callback(self, callback) -> BaseCallback:
-        if isinstance(callback, list):
-            callback = CallbackList(callback)
-        elif callback is None:
-            callback = CallbackList([])
-        elif not isinstance(callback, BaseCallback):
-            callback = ConvertCallback(callback)
-        callback.init_callback(self)
-        return callback
 
     # ---------------------------------------------------------------- acting
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):

@@ -80,8 +80,11 @@ class OnlineSAC(SAC):
         actions, _ = super().predict(flat[0] if single else flat, None, None, deterministic)
         return actions, stack
 
+    def _saved_kwargs(self) -> dict[str, Any]:
+        return dict(self._constructor_kwargs)
+
     def save(self, path: str | Path) -> None:
-        save_baseline(self, path, {"kwargs": self._constructor_kwargs, "env_id": self.env_id,
+        save_baseline(self, path, {"kwargs": self._saved_kwargs(), "env_id": self.env_id,
                                    "frame_stack": self.frame_stack})
 
     @classmethod

@@ -103,10 +103,9 @@ def model_config(model) -> dict[str, Any]:
     constructor arguments (on top of its class's defaults)."""
     if hasattr(model, "config") and hasattr(model.config, "to_dict"):
         return {"class": type(model).__name__, "variant": model.variant, **model.config.to_dict()}
-    saved = model._saved_kwargs() if hasattr(model, "_saved_kwargs") else dict(model._constructor_kwargs)
     return {"class": type(model).__name__, "batch_size": model.batch_size, "learning_rate": model.learning_rate,
             "gamma": model.gamma, **({"frame_stack": model.frame_stack} if hasattr(model, "frame_stack") else {}),
-            **saved}
+            **model._saved_kwargs()}
 
 
 class ProgressCallback(BaseCallback):

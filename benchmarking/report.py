@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarking.methods import METHODS
+from benchmarking.runs import RunSpec
 
 #: The paper's row order within an env.
 KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2, "online": 3}
@@ -30,12 +31,13 @@ def load_results(results_dir: str | Path) -> list[dict]:
 
 
 def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[str, str], list[float]]]:
-    """Rows (datasets, in first-seen order), methods (in ``METHODS`` order) and each cell's per-seed scores."""
+    """Rows (datasets, by task then the paper's kind order), methods (in ``METHODS`` order) and each cell's
+    per-seed scores."""
     cells: dict[tuple[str, str], list[float]] = defaultdict(list)
     row_keys: dict[str, tuple] = {}
     for record in records:
         spec = record["spec"]
-        row = f"{spec['task'].lower()}-{spec['kind']} ({spec['mask']})"
+        row = RunSpec(**spec).row
         row_keys[row] = (spec["task"], KIND_ORDER.get(spec["kind"], len(KIND_ORDER)), spec["kind"], spec["mask"])
         cells[(row, spec["method"])].append(record["scores"]["mean_normalized"])
     methods = [m for m in METHODS if any(method == m for _, method in cells)]

@@ -143,7 +143,7 @@ class FutureDD:
             self.target_return = sampler.best_return
         if log_dir is not None:
             self.set_logger(configure(str(log_dir), list(log_formats)))
-        callback = self._init_callback(callback)
+        callback = init_callback(self, callback)
         callback.on_training_start(locals(), globals())
         self.model.train()
         progress = _progress(progress_bar, total_steps, self.num_timesteps)
@@ -176,16 +176,6 @@ class FutureDD:
         callback.on_training_end()
         self.model.eval()
         return self
-
-    def _init_callback(self, callback) -> BaseCallback:
-        if isinstance(callback, list):
-            callback = CallbackList(callback)
-        elif callback is None:
-            callback = CallbackList([])
-        elif not isinstance(callback, BaseCallback):
-            callback = ConvertCallback(callback)
-        callback.init_callback(self)
-        return callback
 
     def _update_ema(self) -> None:
         cfg = self.config
@@ -360,6 +350,19 @@ class FutureDD:
         self.optimizer.load_state_dict(unflatten_state(trainer["optimizer"], tensors))
         torch.set_rng_state(tensors["torch_rng"])
         self._data_rng.bit_generator.state = trainer["data_rng"]
+
+
+def init_callback(model, callback) -> BaseCallback:
+    """SB3's callback forms (None, a list, a callable, a BaseCallback) as one callback bound to
+    ``model``: what SB3's ``learn`` does, for learners that train offline (FutureDD, the baselines)."""
+    if isinstance(callback, list):
+        callback = CallbackList(callback)
+    elif callback is None:
+        callback = CallbackList([])
+    elif not isinstance(callback, BaseCallback):
+        callback = ConvertCallback(callback)
+    callback.init_callback(model)
+    return callback
 
 
 def DecisionDiffuser(observation_space, action_space, config="cpu", **kwargs) -> FutureDD:  # noqa: N802

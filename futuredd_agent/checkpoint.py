@@ -51,7 +51,7 @@ def write_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
 
 def read_json(path: Path) -> dict[str, Any]:
     if not path.is_file():
-        raise FileNotFoundError(f"missing {path.name} in {path.parent}: not a saved FutureDD agent")
+        raise FileNotFoundError(f"missing {path.name} in {path.parent}: not a complete saved model")
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -60,7 +60,7 @@ def read_json(path: Path) -> dict[str, Any]:
 
 def read_tensors(path: Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
-        raise FileNotFoundError(f"missing {path.name} in {path.parent}: not a saved FutureDD agent")
+        raise FileNotFoundError(f"missing {path.name} in {path.parent}: not a complete saved model")
     try:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError) as err:

@@ -9,9 +9,9 @@ import torch
 from baselines import TD3BC, OfflineSAC, OnlineSAC
 from baselines.offline import OBS_STD_EPS, replay_buffer_from
 from benchmarking import evaluate
-from benchmarking.methods import METHODS, train_method
+from benchmarking.methods import DIFFUSION_METHODS, METHODS, train_method
 
-OFFLINE = [name for name, m in METHODS.items() if m.offline and name not in ("futuredd", "dd", "futuredd_wor")]
+OFFLINE = [name for name, m in METHODS.items() if m.offline and name not in DIFFUSION_METHODS]
 
 
 def _actions(model, observations):
