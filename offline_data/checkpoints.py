@@ -50,3 +50,21 @@ def update_shipped_manifest(task: str, chosen: dict) -> None:
         "medium_replay": [shipped(r) for r in chosen["medium_replay"]],
     }
     write_json(MANIFEST, manifest)
+
+
+def markdown_table(manifest: dict | None = None) -> str:
+    """The README's table of the shipped checkpoints, from the manifest (the one source of these numbers)."""
+    from offline_data.references import reference_scores
+
+    manifest = shipped_manifest() if manifest is None else manifest
+    lines = ["| task | checkpoint | SAC env steps | deterministic return (10 episodes) | D4RL-normalized "
+             "| D4RL reference (random / expert) |", "|---|---|---|---|---|---|"]
+    for task, chosen in manifest.items():
+        low, high = reference_scores(task)
+        for name in ("medium", "expert"):
+            r = chosen[name]
+            lines.append(f"| {task} | {name} | {r['steps']:,} | {r['return_mean']:.0f} ± {r['return_std']:.0f} "
+                         f"| {r['normalized']:.1f} | {low:.0f} / {high:.0f} |")
+        replay = chosen["medium_replay"]
+        lines.append(f"| {task} | medium-replay | {len(replay)} checkpoints up to {replay[-1]['steps']:,} | | | |")
+    return "\n".join(lines)

@@ -4,6 +4,7 @@ checkpoints that datasets are collected from.
     python scripts/train_behavior.py train --task Hopper --total-steps 1000000
     python scripts/train_behavior.py train --task Hopper --total-steps 1000000 --resume
     python scripts/train_behavior.py export --task Hopper
+    python scripts/train_behavior.py table      # the shipped checkpoints, as the README's table
 
 ``train`` writes actors, manifest.json and a resumable state under
 runs/behavior/<task>/; ``export`` copies the actors, the run's manifest and the
@@ -31,7 +32,7 @@ from offline_data.behavior import (
     read_manifest,
     refill_replay_buffer,
 )
-from offline_data.checkpoints import SHIPPED_DIR, select_checkpoints, update_shipped_manifest
+from offline_data.checkpoints import SHIPPED_DIR, markdown_table, select_checkpoints, update_shipped_manifest
 
 
 def train(args) -> None:
@@ -102,8 +103,9 @@ def main(argv=None) -> None:
     e = sub.add_parser("export")
     e.add_argument("--task", required=True)
     e.add_argument("--out", default="runs/behavior")
+    sub.add_parser("table", help="print the shipped checkpoints as a markdown table")
     args = parser.parse_args(argv)
-    {"train": train, "export": export}[args.command](args)
+    {"train": train, "export": export, "table": lambda _: print(markdown_table())}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -26,3 +26,21 @@ def test_training_state_round_trip_and_resume_without_the_buffer(tmp_path):
     refill_replay_buffer(shipped, 50, seed=0)
     assert shipped.replay_buffer.pos == 50
     assert np.abs(shipped.replay_buffer.actions[:50]).max() <= 1.0
+
+
+def test_shipped_manifest_is_consistent_and_tabled():
+    """Every shipped checkpoint exists, its normalized score follows D4RL's constants, and the README table shows it."""
+    from offline_data.checkpoints import SHIPPED_DIR, markdown_table, shipped_manifest
+    from offline_data.references import normalized_score
+
+    manifest = shipped_manifest()
+    assert manifest, "no shipped behaviour checkpoints"
+    table = markdown_table(manifest)
+    for task, chosen in manifest.items():
+        for record in [chosen["medium"], chosen["expert"], *chosen["medium_replay"]]:
+            assert (SHIPPED_DIR / record["file"]).is_file(), record["file"]
+            assert record["n_episodes"] >= 10
+            assert abs(record["normalized"] - normalized_score(task, record["return_mean"])) < 1e-6
+        assert chosen["medium_replay"][-1]["steps"] == chosen["medium"]["steps"]
+        assert chosen["medium"]["return_mean"] < chosen["expert"]["return_mean"]
+        assert f"| {task} | expert | {chosen['expert']['steps']:,} |" in table
