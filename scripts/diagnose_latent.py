@@ -1,0 +1,98 @@
+"""Is a FutureDD agent's future latent collapsed, or does the prior fall short of the encoder?
+
+    python scripts/diagnose_latent.py --model runs/futuredd-model --dataset pomdp/hopper/medium-v0 \
+        --env pomdp_envs/Hopper-D2-v0
+    python scripts/diagnose_latent.py --train-steps 2000 --set beta=0.001 --save runs/beta0001 \
+        --dataset pomdp/hopper/medium-v0 --env pomdp_envs/Hopper-D2-v0 --episodes 5
+
+Prints the statistics of ``futuredd_agent.diagnostics.latent_diagnostics`` (see
+its docstring for how to read them) and, with ``--episodes``, the agent's
+normalized score on the masked env; writes them all to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import pomdp_envs  # noqa: F401  (registers the ids)
+from futuredd_agent import FutureDD
+from futuredd_agent.diagnostics import latent_diagnostics
+from offline_data.loading import load_masked
+from offline_data.minari_write import minari_root
+from offline_data.safe_io import write_json
+
+
+def parse_overrides(pairs: list[str]) -> dict:
+    """``key=value`` pairs, each value read as JSON where it parses (numbers, booleans), else as a string."""
+    overrides = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set takes key=value, not {pair!r}")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    return overrides
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", required=True, help="a Minari id with full-state observations")
+    parser.add_argument("--env", required=True, help="the masked pomdp_envs id the agent acts on")
+    parser.add_argument("--root", default=None, help="Minari datasets root")
+    parser.add_argument("--model", default=None, help="a saved FutureDD agent; else one is trained")
+    parser.add_argument("--train-steps", type=int, default=2000)
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="FutureDD config overrides")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--save", default=None, help="where to save a trained agent")
+    parser.add_argument("--windows", type=int, default=512)
+    parser.add_argument("--episodes", type=int, default=0, help="evaluation episodes (0: none)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="runs/diagnose_latent.json")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    report: dict = {"dataset": args.dataset}
+    if args.model is not None:
+        agent = FutureDD.load(args.model)
+        report["model"] = args.model
+    else:
+        env = gym.make(args.env)
+        agent = FutureDD(env.observation_space, env.action_space, config=args.preset, seed=args.seed,
+                         mask=pomdp_envs.get_mask(args.env), **parse_overrides(args.set))
+        env.close()
+    with minari_root(args.root):
+        data = load_masked(args.dataset, args.env)
+    if args.model is None:
+        start = time.perf_counter()
+        agent.learn(data, args.train_steps, progress_bar=True)
+        report["train_s"] = time.perf_counter() - start
+        if args.save:
+            agent.save(args.save)
+    report.update(env=args.env, config=agent.config.to_dict(), latent=latent_diagnostics(agent, data, args.windows))
+    stats = report["latent"]
+    print(f"KL(q || N(0, I)) {stats['kl_standard']:.3f} nats   KL(q || prior) {stats['kl_prior']:.3f} nats")
+    for name in ("encoder_mu_std", "encoder_sigma", "prior_mu_std", "prior_sigma"):
+        print(f"{name:<16}" + " ".join(f"{v:6.3f}" for v in stats[name]))
+    print("inverse-dynamics MSE with z = " + ", ".join(f"{k} {v:.4f}" for k, v in stats["inverse_mse"].items()))
+    if args.episodes:
+        from benchmarking.harness import evaluate
+
+        result = evaluate(agent, args.env, args.episodes, seed=1000)
+        report["evaluation"] = result.to_dict()
+        print(f"normalized score {result.mean_normalized:.1f} over {args.episodes} episodes "
+              f"(lengths {int(np.mean(result.lengths))} on average)")
+    write_json(Path(args.out), report)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""The latent diagnostics tell a collapsed encoder from an informative one."""
+
+import gymnasium as gym
+import pytest
+import torch
+
+from futuredd_agent import FutureDD
+from futuredd_agent.diagnostics import latent_diagnostics
+
+
+def trained_agent(episodes, **overrides) -> FutureDD:
+    env = gym.make("Hopper-v5")
+    agent = FutureDD(env.observation_space, env.action_space, config="cpu", seed=0, batch_size=8, **overrides)
+    env.close()
+    return agent.learn(episodes, 2, progress_bar=False)
+
+
+def test_a_collapsed_encoder_reads_as_collapsed(hopper_random_episodes):
+    agent = trained_agent(hopper_random_episodes)
+    head = agent.ema.encoder.head
+    with torch.no_grad():  # q(z) = N(0, I) for every window: mean 0, log std 0
+        head.weight.zero_()
+        head.bias.zero_()
+    stats = latent_diagnostics(agent, hopper_random_episodes, n_windows=64)
+    assert stats["kl_standard"] == pytest.approx(0.0, abs=1e-6)
+    assert max(stats["encoder_mu_std"]) == pytest.approx(0.0, abs=1e-6)
+    assert stats["encoder_sigma"] == pytest.approx([1.0] * agent.config.latent_dim)
+    assert stats["inverse_mse"]["encoder_mean"] == pytest.approx(stats["inverse_mse"]["zeros"])
+
+
+def test_an_informative_encoder_reads_as_informative(hopper_random_episodes):
+    agent = trained_agent(hopper_random_episodes)
+    with torch.no_grad():  # a large, window-dependent mean
+        agent.ema.encoder.head.weight.mul_(50.0)
+    stats = latent_diagnostics(agent, hopper_random_episodes, n_windows=64)
+    assert stats["kl_standard"] > 1.0
+    assert min(stats["encoder_mu_std"]) > 0.1
+    mse = stats["inverse_mse"]
+    assert mse["encoder_mean"] != pytest.approx(mse["shuffled"], rel=1e-3)  # the inverse model sees z
+
+
+def test_diagnostics_need_a_trained_agent_with_a_latent(hopper_random_episodes):
+    env = gym.make("Hopper-v5")
+    untrained = FutureDD(env.observation_space, env.action_space, config="cpu")
+    with pytest.raises(ValueError, match="not trained"):
+        latent_diagnostics(untrained, hopper_random_episodes)
+    dd = FutureDD(env.observation_space, env.action_space, config="cpu", variant="dd")
+    with pytest.raises(ValueError, match="no future latent"):
+        latent_diagnostics(dd, hopper_random_episodes)
+
+
+def test_diagnose_script_trains_saves_and_reloads(tiny_hopper, tmp_path):
+    import json
+    import runpy
+    from pathlib import Path
+
+    main = runpy.run_path(str(Path(__file__).parents[1] / "scripts" / "diagnose_latent.py"))["main"]
+    _, env_id, root = tiny_hopper
+    common = ["--dataset", "pomdp/hopper/medium-v0", "--env", env_id, "--root", str(root), "--windows", "16"]
+    main([*common, "--train-steps", "2", "--set", "beta=0.5", "batch_size=4", "--save", str(tmp_path / "agent"),
+          "--out", str(tmp_path / "trained.json")])
+    main([*common, "--model", str(tmp_path / "agent"), "--out", str(tmp_path / "loaded.json")])
+    trained, loaded = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("trained", "loaded"))
+    assert trained["config"]["beta"] == 0.5 and trained["config"]["batch_size"] == 4
+    for key in ("kl_standard", "kl_prior", "encoder_mu_std", "prior_mu_std"):  # the same EMA nets and windows
+        assert loaded["latent"][key] == pytest.approx(trained["latent"][key], rel=1e-5)
+    assert loaded["latent"]["inverse_mse"] == pytest.approx(trained["latent"]["inverse_mse"], rel=1e-5)
