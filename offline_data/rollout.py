@@ -60,13 +60,23 @@ def episode_seeds(*key: int) -> Iterator[int]:
         yield int(rng.integers(2**31 - 1))
 
 
+class WithoutStepInfo(gym.Wrapper):
+    """Drops the step's info dict. Datasets store no infos, and a vector env merges every sub-env's
+    info into arrays at every step: about a tenth of Hopper's vector stepping time on 2 cores."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = self.env.step(action)
+        return obs, reward, terminated, truncated, {}
+
+
 def make_vector_env(env_id: str, num_envs: int, mode: str = "sync",
                     max_episode_steps: int | None = None) -> gym.vector.VectorEnv:
     """``mode`` "sync" was faster than "async" on the 2-core machine this was written on (README).
     ``max_episode_steps`` overrides the env's time limit (short episodes for tests)."""
     limit = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, disable_env_checker=True,
-                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED}, **limit)
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED},
+                        wrappers=[WithoutStepInfo], **limit)
 
 
 def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, seeds: Iterator[int],
