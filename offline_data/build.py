@@ -23,6 +23,7 @@ class BuiltDataset:
     mean_return: float
     normalized: float
     seconds: float
+    megabytes: float  # on disk
 
 
 def describe(task: str, kind: str, steps: int) -> str:
@@ -59,13 +60,15 @@ def build_datasets(task: str, kinds: Sequence[str], steps: int | None = None, *,
         write_dataset(name, episodes, source_env_id(task), ref_scores=(low, high), root=root, force=force,
                       algorithm_name=f"SB3 SAC checkpoints ({kind})", description=describe(task, kind, n_steps))
         mean_return = float(np.mean([ep.episode_return for ep in episodes]))
+        seconds = time.perf_counter() - start
+        size = sum(f.stat().st_size for f in (root / name).rglob("*") if f.is_file()) / 1e6
         built.append(BuiltDataset(name, len(episodes), sum(ep.steps for ep in episodes), mean_return,
-                                  normalized_score(task, mean_return), time.perf_counter() - start))
+                                  normalized_score(task, mean_return), seconds, size))
     return built
 
 
 def format_built(built: Sequence[BuiltDataset]) -> str:
-    lines = [f"{'dataset':<32}{'episodes':>9}{'steps':>10}{'return':>10}{'normalized':>12}{'seconds':>9}"]
-    lines += [f"{b.dataset_id:<32}{b.episodes:>9}{b.steps:>10}{b.mean_return:>10.1f}{b.normalized:>12.1f}"
-              f"{b.seconds:>9.1f}" for b in built]
+    lines = [f"{'dataset':<36}{'episodes':>9}{'steps':>10}{'return':>10}{'normalized':>12}{'seconds':>9}{'MB':>7}"]
+    lines += [f"{b.dataset_id:<36}{b.episodes:>9}{b.steps:>10}{b.mean_return:>10.1f}{b.normalized:>12.1f}"
+              f"{b.seconds:>9.1f}{b.megabytes:>7.1f}" for b in built]
     return "\n".join(lines)

@@ -1,6 +1,7 @@
 """Collect Minari datasets (hdf5) from the shipped behaviour checkpoints.
 
     python scripts/collect_datasets.py --task Hopper
+    python scripts/collect_datasets.py --tasks Hopper Walker2d HalfCheetah    # every dataset, 100k steps each
     python scripts/collect_datasets.py --task Hopper --kinds medium expert --steps 100000 --force
     python scripts/collect_datasets.py --task Hopper --d4rl-sizes --root /data/minari
 
@@ -15,13 +16,13 @@ import argparse
 import torch
 
 from offline_data.build import build_datasets, format_built
-from offline_data.collect import KINDS
-from offline_data.minari_write import datasets_root
+from offline_data.collect import KINDS, dataset_id
+from offline_data.minari_write import check_absent, datasets_root
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="Hopper")
+    parser.add_argument("--tasks", "--task", nargs="+", default=["Hopper"], help="base tasks, e.g. Hopper Walker2d")
     parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     parser.add_argument("--steps", type=int, default=None,
                         help="steps per dataset (medium-expert gets twice: medium + expert); default 100000")
@@ -40,12 +41,15 @@ def main(argv=None) -> None:
         parser.error("give --steps or --d4rl-sizes, not both")
     torch.set_num_threads(1)
     root = datasets_root(args.root)
-    try:
-        built = build_datasets(args.task, args.kinds, args.steps, d4rl_sizes=args.d4rl_sizes, root=root,
-                               force=args.force, num_envs=args.num_envs, seed=args.seed,
-                               vector_mode=args.vector_mode, workers=args.workers, progress=not args.no_progress)
+    try:  # every id first: a clash is found before anything is collected
+        for task in args.tasks:
+            for kind in args.kinds:
+                check_absent(dataset_id(task, kind), root, args.force)
     except FileExistsError as err:
         parser.error(str(err))
+    built = [dataset for task in args.tasks for dataset in build_datasets(
+        task, args.kinds, args.steps, d4rl_sizes=args.d4rl_sizes, root=root, force=args.force, num_envs=args.num_envs,
+        seed=args.seed, vector_mode=args.vector_mode, workers=args.workers, progress=not args.no_progress)]
     print(f"\nroot: {root}")
     print(format_built(built))
 

@@ -345,3 +345,21 @@ def test_worker_processes_give_reproducible_distinct_episodes():
     assert sum(e.steps for e in first) >= 160
     replayed = replay(ENV_ID, first[-1].seed, first[-1].actions)  # an episode of the second process replays alone
     np.testing.assert_allclose(replayed[1], first[-1].rewards)
+
+
+def test_collect_script_builds_several_tasks_and_checks_every_id_first(tmp_path, capsys):
+    import runpy
+
+    main = runpy.run_path(str(Path(__file__).parents[1] / "scripts" / "collect_datasets.py"))["main"]
+    args = ["--kinds", "random", "medium", "--steps", "40", "--num-envs", "2", "--root", str(tmp_path),
+            "--no-progress"]
+    main(["--tasks", "Hopper", *args])
+    printed = capsys.readouterr().out
+    assert "pomdp/hopper/medium-v0" in printed and "MB" in printed
+    with pytest.raises(SystemExit):  # Hopper's ids exist: nothing is collected, Walker2d's included
+        main(["--tasks", "Walker2d", "Hopper", *args])
+    assert not (tmp_path / "pomdp" / "walker2d").exists()
+    main(["--tasks", "Walker2d", "Hopper", *args, "--force"])
+    with minari_write.minari_root(tmp_path):
+        for task in ("hopper", "walker2d"):
+            assert minari.load_dataset(f"pomdp/{task}/medium-v0").total_steps >= 40
