@@ -108,6 +108,17 @@ class FutureDD:
         return None
 
     # ----------------------------------------------------------------- learning
+    def masked_episodes(self, dataset, mask=None) -> Episodes:
+        """``dataset`` (what ``learn`` accepts) as episodes of the observations this agent acts on: full-state
+        data is masked with ``mask``, by default the agent's own; already masked data is taken as it is."""
+        already_masked = isinstance(dataset, Episodes) or hasattr(dataset, "episode_starts")
+        episodes = episodes_from(dataset, None if already_masked else (mask if mask is not None else self.mask))
+        if episodes.obs_dim != self.observation_space.shape[0] or episodes.action_dim != self.action_space.shape[0]:
+            raise ValueError(f"dataset gives observations of {episodes.obs_dim} dims and actions of "
+                             f"{episodes.action_dim}; the agent expects {self.observation_space.shape[0]} and "
+                             f"{self.action_space.shape[0]} (is the mask right?)")
+        return episodes
+
     def learn(self, dataset, total_steps: int, callback=None, progress_bar: bool = True, mask=None,
               checkpoint_dir: str | Path | None = None, resume: bool = False, log_dir: str | Path | None = None,
               log_formats: tuple[str, ...] = ("csv",), log_interval: int = 100) -> FutureDD:
@@ -123,13 +134,7 @@ class FutureDD:
         ``offline_data.loading.load_masked`` (already masked), or a list of
         full-state episode dicts.
         """
-        already_masked = isinstance(dataset, Episodes) or hasattr(dataset, "episode_starts")
-        mask = None if already_masked else (mask if mask is not None else self.mask)
-        episodes = episodes_from(dataset, mask)
-        if episodes.obs_dim != self.observation_space.shape[0] or episodes.action_dim != self.action_space.shape[0]:
-            raise ValueError(f"dataset gives observations of {episodes.obs_dim} dims and actions of "
-                             f"{episodes.action_dim}; the agent expects {self.observation_space.shape[0]} and "
-                             f"{self.action_space.shape[0]} (is the mask right?)")
+        episodes = self.masked_episodes(dataset, mask)
         checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         if resume:
             if checkpoint_dir is None:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from futuredd_agent.data import Episodes, WindowSampler, episodes_from
+from futuredd_agent.data import WindowSampler
 from futuredd_agent.model import masked_mean
 from futuredd_agent.nets.future import gaussian_kl
 
@@ -36,8 +36,7 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
         raise ValueError("this agent has no future latent (latent_dim=0, Decision Diffuser)")
     if agent.obs_normalizer is None:
         raise ValueError("the agent is not trained yet: learn() or load() it first")
-    already_masked = isinstance(dataset, Episodes) or hasattr(dataset, "episode_starts")
-    episodes = episodes_from(dataset, None if already_masked else (mask if mask is not None else agent.mask))
+    episodes = agent.masked_episodes(dataset, mask)
     model, cfg = agent.ema, agent.config
     batch = WindowSampler(episodes, cfg, agent.obs_normalizer, agent.action_normalizer).sample(
         n_windows, np.random.default_rng(seed))

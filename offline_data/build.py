@@ -32,18 +32,24 @@ def describe(task: str, kind: str, steps: int) -> str:
             f"by offline_data (D4RL's recipe). Acting: {parts}.")
 
 
+def check_ids_absent(tasks: Sequence[str], kinds: Sequence[str], root: Path, force: bool) -> None:
+    """Every id of ``tasks`` x ``kinds`` before anything is collected: an existing one is a
+    ``FileExistsError`` unless ``force``."""
+    for task in tasks:
+        for kind in kinds:
+            check_absent(dataset_id(task, kind), root, force)
+
+
 def build_datasets(task: str, kinds: Sequence[str], steps: int | None = None, *, d4rl_sizes: bool = False,
                    root: str | Path | None = None, force: bool = False, num_envs: int = 16, seed: int = 0,
                    vector_mode: str = "sync", workers: int = 1, progress: bool = True) -> list[BuiltDataset]:
     """Collect each kind and write it as ``pomdp/<task>/<kind>-v0`` under ``root``.
 
-    Every id is checked before anything is collected: an existing one is a
-    ``FileExistsError`` unless ``force``. medium-expert reuses the medium and
+    Every id is checked first (``check_ids_absent``). medium-expert reuses the medium and
     expert episodes of this call when their sizes match (the same episodes by design).
     """
     root = datasets_root(root)
-    for kind in kinds:
-        check_absent(dataset_id(task, kind), root, force)
+    check_ids_absent([task], kinds, root, force)
     low, high = reference_scores(task)
     built, kept = [], {}
     for kind in kinds:

@@ -15,9 +15,9 @@ import argparse
 
 import torch
 
-from offline_data.build import build_datasets, format_built
-from offline_data.collect import KINDS, dataset_id
-from offline_data.minari_write import check_absent, datasets_root
+from offline_data.build import build_datasets, check_ids_absent, format_built
+from offline_data.collect import KINDS
+from offline_data.minari_write import datasets_root
 
 
 def main(argv=None) -> None:
@@ -41,10 +41,8 @@ def main(argv=None) -> None:
         parser.error("give --steps or --d4rl-sizes, not both")
     torch.set_num_threads(1)
     root = datasets_root(args.root)
-    try:  # every id first: a clash is found before anything is collected
-        for task in args.tasks:
-            for kind in args.kinds:
-                check_absent(dataset_id(task, kind), root, args.force)
+    try:  # every task's ids first: a clash is found before anything is collected
+        check_ids_absent(args.tasks, args.kinds, root, args.force)
     except FileExistsError as err:
         parser.error(str(err))
     built = [dataset for task in args.tasks for dataset in build_datasets(
