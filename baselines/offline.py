@@ -5,6 +5,7 @@ stepped. ``OfflineAlgorithm`` is a mixin placed before the SB3 class.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -14,8 +15,16 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
 from tqdm.auto import tqdm
 
-from baselines.persistence import load_weights, read_baseline, save_baseline
+from baselines.persistence import (
+    TRAINER_JSON,
+    load_training_state,
+    load_weights,
+    read_baseline,
+    save_baseline,
+    save_training_state,
+)
 from futuredd_agent.agent import init_callback
+from futuredd_agent.checkpoint import read_json
 from offline_data.loading import MaskedDataset, load_masked
 
 #: std floor of observation normalization, as TD3+BC's code uses.
@@ -69,38 +78,75 @@ class OfflineAlgorithm:
 
     # ---------------------------------------------------------------- learning
     def learn(self, dataset, total_steps: int, callback=None, progress_bar: bool = True, mask=None,
-              log_interval: int = 1000):
+              log_interval: int = 1000, checkpoint_dir: str | Path | None = None, resume: bool = False,
+              checkpoint_every: int = 10_000):
         """``total_steps`` gradient steps on ``dataset`` (see ``dataset_arrays``); the SB3
-        logger dumps every ``log_interval`` steps and callbacks are called every step."""
-        if total_steps < 1:
-            raise ValueError(f"total_steps must be positive; got {total_steps}")
+        logger dumps every ``log_interval`` steps and callbacks are called every step.
+
+        With ``checkpoint_dir``, a training state is written there atomically every
+        ``checkpoint_every`` steps and at the end; ``resume=True`` continues the call
+        that wrote it (its ``total_steps`` counted from that call's start), exactly as
+        if it had not been cut off.
+        """
+        if total_steps < 1 or checkpoint_every < 1:
+            raise ValueError(f"total_steps and checkpoint_every must be positive; got {total_steps}, "
+                             f"{checkpoint_every}")
+        if resume and checkpoint_dir is None:
+            raise ValueError("resume=True needs the checkpoint_dir to resume from")
         data = dataset_arrays(dataset, mask)
         dims = (data.observations.shape[1], data.actions.shape[1])
         if dims != (self.observation_space.shape[0], self.action_space.shape[0]):
             raise ValueError(f"dataset gives observations of {dims[0]} dims and actions of {dims[1]}; the model "
                              f"expects {self.observation_space.shape[0]} and {self.action_space.shape[0]}")
-        if self.normalize_observations:
+        done = 0
+        if resume and (Path(checkpoint_dir) / TRAINER_JSON).exists():
+            done = self._resume(Path(checkpoint_dir), data)
+        elif self.normalize_observations:
             self.obs_mean = data.observations.mean(axis=0)
             self.obs_std = data.observations.std(axis=0) + OBS_STD_EPS
         self.replay_buffer = replay_buffer_from(data, self.observation_space, self.action_space,
                                                 self.obs_mean, self.obs_std, self.device)
         callback = init_callback(self, callback)
         callback.on_training_start(locals(), globals())
-        bar = tqdm(total=total_steps, desc=f"{type(self).__name__}.learn", unit="step", disable=not progress_bar)
-        for step in range(1, total_steps + 1):
+        bar = tqdm(total=total_steps, initial=done, desc=f"{type(self).__name__}.learn", unit="step",
+                   disable=not progress_bar)
+        for step in range(done + 1, total_steps + 1):
             self._current_progress_remaining = 1.0 - step / total_steps
             self.train(gradient_steps=1, batch_size=self.batch_size)
             self.num_timesteps += 1
             bar.update(1)
+            if checkpoint_dir is not None and step % checkpoint_every == 0:
+                self._save_training_state(Path(checkpoint_dir), step, data)
             if not callback.on_step():
                 break
             if step % log_interval == 0 or step == total_steps:
                 self.logger.record("time/gradient_steps", self.num_timesteps)
                 self.logger.dump(self.num_timesteps)
         bar.close()
+        if checkpoint_dir is not None and done < total_steps:
+            self._save_training_state(Path(checkpoint_dir), step, data)
         callback.on_training_end()
         self.replay_buffer = None  # the dataset is not part of the model
         return self
+
+    def _save_training_state(self, directory: Path, step: int, data: MaskedDataset) -> None:
+        save_training_state(self, directory, {
+            "step": step, "num_timesteps": int(self.num_timesteps), "n_updates": int(self._n_updates),
+            "kwargs": self._saved_kwargs(), "dataset_steps": int(data.num_steps),
+            "obs_mean": self.obs_mean.tolist(), "obs_std": self.obs_std.tolist()})
+
+    def _resume(self, directory: Path, data: MaskedDataset) -> int:
+        """Load the training state in ``directory``; returns the steps its ``learn`` call had done."""
+        kwargs = json.loads(json.dumps(self._saved_kwargs()))  # as JSON gives it back (tuples as lists)
+        saved = read_json(directory / TRAINER_JSON)
+        if saved.get("kwargs") != kwargs or saved.get("dataset_steps") != data.num_steps:
+            raise ValueError(f"the training state in {directory} was made with {saved.get('kwargs')} on a dataset "
+                             f"of {saved.get('dataset_steps')} steps; this run has {kwargs} and {data.num_steps} "
+                             f"steps: use another checkpoint_dir")
+        progress = load_training_state(self, directory)
+        self.num_timesteps, self._n_updates = progress["num_timesteps"], progress["n_updates"]
+        self.obs_mean, self.obs_std = np.asarray(progress["obs_mean"]), np.asarray(progress["obs_std"])
+        return progress["step"]
 
     # ---------------------------------------------------------------- acting
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):

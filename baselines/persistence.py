@@ -11,6 +11,8 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
+import torch
 
 from futuredd_agent.checkpoint import (
     box_from_dict,
@@ -23,8 +25,10 @@ from futuredd_agent.checkpoint import (
     write_tensors,
 )
 from offline_data.safe_io import atomic_path
+from offline_data.torch_state import restore_sb3_state, sb3_state
 
 WEIGHTS, BASELINE_JSON = "weights.safetensors", "baseline.json"
+TRAINER_TENSORS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
 FORMAT_VERSION = 1
 
 
@@ -72,3 +76,33 @@ def load_weights(model, path: str | Path) -> None:
     path = Path(path)
     load_state_strict(model.policy, read_tensors(path / WEIGHTS), "", path / WEIGHTS)
     model.policy.set_training_mode(False)
+
+
+def save_training_state(model, directory: str | Path, progress: dict[str, Any]) -> None:
+    """Weights, optimizer states, SB3's variables and both RNGs (SB3's buffer samples with numpy's
+    global one), written atomically: training resumed from them continues exactly."""
+    structure, tensors = sb3_state(model)
+    tensors["torch_rng"] = torch.get_rng_state()
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    meta = {"format_version": FORMAT_VERSION, "class": type(model).__name__, "state": structure,
+            "numpy_rng": [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)], **progress}
+    with atomic_path(directory) as tmp:
+        tmp.mkdir()
+        write_tensors(tmp / TRAINER_TENSORS, tensors)
+        (tmp / TRAINER_JSON).write_text(json.dumps(meta))
+
+
+def load_training_state(model, directory: str | Path) -> dict[str, Any]:
+    """Restore what :func:`save_training_state` wrote into ``model``; returns its ``progress`` fields."""
+    directory = Path(directory)
+    meta = read_json(directory / TRAINER_JSON)
+    if meta.get("format_version") != FORMAT_VERSION or meta.get("class") != type(model).__name__:
+        raise ValueError(f"{directory} holds a training state of {meta.get('class')} (format "
+                         f"{meta.get('format_version')}); expected {type(model).__name__} (format {FORMAT_VERSION})")
+    tensors = read_tensors(directory / TRAINER_TENSORS)
+    torch_rng = tensors.pop("torch_rng")
+    restore_sb3_state(model, meta["state"], tensors)
+    torch.set_rng_state(torch_rng)
+    kind, keys, pos, has_gauss, cached = meta["numpy_rng"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+    return {k: v for k, v in meta.items() if k not in ("format_version", "class", "state", "numpy_rng")}

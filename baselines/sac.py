@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FlattenObservation, FrameStackObservation
 from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 from baselines.offline import OfflineAlgorithm
@@ -62,6 +63,31 @@ class OnlineSAC(SAC):
             self._setup_model()
         self.frame_dim = self.observation_space.shape[0] // frame_stack
 
+    def learn(self, total_timesteps: int, callback=None, progress_bar: bool = False,
+              checkpoint_dir: str | Path | None = None, resume: bool = False, checkpoint_every: int = 10_000,
+              **kwargs: Any) -> OnlineSAC:
+        """SB3's ``learn``; with ``checkpoint_dir``, the training state (weights, optimizers, replay
+        buffer) is written there atomically every ``checkpoint_every`` env steps and at the end, and
+        ``resume=True`` continues it up to ``total_timesteps`` in all. Not bit-exact: the episode
+        running at the cut restarts, and the RNGs are not restored."""
+        from offline_data.behavior import load_training_state, save_training_state
+
+        if resume and checkpoint_dir is None:
+            raise ValueError("resume=True needs the checkpoint_dir to resume from")
+        resumed = resume and (Path(checkpoint_dir) / "state.json").exists()
+        if resumed:
+            load_training_state(self, Path(checkpoint_dir))
+        if checkpoint_dir is not None:
+            callback = [*(callback if isinstance(callback, list) else [callback] if callback else []),
+                        _SaveTrainingState(Path(checkpoint_dir), checkpoint_every)]
+        remaining = total_timesteps - self.num_timesteps if resumed else total_timesteps
+        if remaining > 0:
+            super().learn(remaining, callback=callback, progress_bar=progress_bar, reset_num_timesteps=not resumed,
+                          **kwargs)
+        if checkpoint_dir is not None and remaining > 0:
+            save_training_state(self, Path(checkpoint_dir))
+        return self
+
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs = np.asarray(observation, dtype=np.float64)
         if self.frame_stack == 1 or obs.shape[-1] == self.observation_space.shape[0]:
@@ -100,3 +126,19 @@ class OnlineSAC(SAC):
         load_weights(model, path)
         model.num_timesteps = int(meta["num_timesteps"])
         return model
+
+
+
+class _SaveTrainingState(BaseCallback):
+    """Writes the training state every ``every`` env steps."""
+
+    def __init__(self, directory: Path, every: int):
+        super().__init__()
+        self.directory, self.every = directory, every
+
+    def _on_step(self) -> bool:
+        from offline_data.behavior import save_training_state
+
+        if self.num_timesteps % self.every == 0:
+            save_training_state(self.model, self.directory)
+        return True

@@ -80,9 +80,11 @@ def check_method(name: str) -> Method:
 
 
 def train_method(name: str, env_id: str, dataset, steps: int, seed: int, preset: str = "cpu",
-                 progress: ProgressFn | None = None, progress_bar: bool = False):
+                 progress: ProgressFn | None = None, progress_bar: bool = False, checkpoint_dir=None):
     """Build ``name`` for the masked ``env_id`` and train it: on ``dataset`` (a ``MaskedDataset``
-    with the env's mask) for ``steps`` gradient steps, or online for ``steps`` env steps."""
+    with the env's mask) for ``steps`` gradient steps, or online for ``steps`` env steps.
+
+    With ``checkpoint_dir``, training checkpoints there and resumes from what it holds."""
     method = check_method(name)
     from pomdp_envs import get_mask
 
@@ -91,10 +93,11 @@ def train_method(name: str, env_id: str, dataset, steps: int, seed: int, preset:
     env.close()
     model = method.build(observation_space, action_space, env_id, seed, get_mask(env_id), preset=preset)
     callback = None if progress is None else ProgressCallback(progress, steps)
+    resuming = {"checkpoint_dir": checkpoint_dir, "resume": checkpoint_dir is not None}
     if method.offline:
-        model.learn(dataset, steps, callback=callback, progress_bar=progress_bar)
+        model.learn(dataset, steps, callback=callback, progress_bar=progress_bar, **resuming)
     else:
-        model.learn(steps, callback=callback, progress_bar=progress_bar)
+        model.learn(steps, callback=callback, progress_bar=progress_bar, **resuming)
     return model
 
 

@@ -3,12 +3,15 @@ evaluate it with the harness, and write one JSON file.
 
 A run's file is its record of completion: it is written atomically at the end,
 so a sweep that was cut off resumes by skipping every run whose file exists.
+A run's training checkpoints under ``<results>/.checkpoints/<run id>/`` while it
+runs, so a run that was cut off resumes where its last checkpoint left it.
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import shutil
 import subprocess
 import time
 from collections.abc import Callable
@@ -72,6 +75,10 @@ class RunSpec:
     def result_path(self, results_dir: str | Path) -> Path:
         return Path(results_dir) / f"{self.run_id}.json"
 
+    def checkpoint_path(self, results_dir: str | Path) -> Path:
+        """Where the run's training checkpoints until its result is written."""
+        return Path(results_dir) / ".checkpoints" / self.run_id
+
 
 def finished(spec: RunSpec, results_dir: str | Path) -> bool:
     """Whether ``spec`` has a result; a result of another configuration under its name is an error."""
@@ -108,8 +115,9 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     if check_method(spec.method).offline:
         with minari_root(datasets_root):
             data = load_masked(spec.dataset_id, spec.env_id)
+    checkpoint_dir = spec.checkpoint_path(results_dir)
     model = train_method(spec.method, spec.env_id, data, spec.steps, spec.seed, spec.preset,
-                         progress=(lambda d, t: say("train", d, t)) if say else None)
+                         progress=(lambda d, t: say("train", d, t)) if say else None, checkpoint_dir=checkpoint_dir)
     trained = time.perf_counter()
     # Evaluation seeds depend on the training seed only, so every method meets the same episodes.
     result = evaluate(model, spec.env_id, spec.eval_episodes, seed=1000 * (spec.seed + 1), ref_scores=data,
@@ -130,6 +138,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
     write_json(spec.result_path(results_dir), record)
+    shutil.rmtree(checkpoint_dir, ignore_errors=True)
     return record
 
 

@@ -27,7 +27,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from offline_data import source_env_id
 from offline_data.references import normalized_score
 from offline_data.safe_io import atomic_path, write_json
-from offline_data.torch_state import flatten_state, unflatten_state
+from offline_data.torch_state import restore_sb3_state, sb3_state, unflatten_state
 
 #: SAC's SB3 defaults, with the 10k random warm-up steps RL Zoo uses on MuJoCo.
 SAC_KWARGS = {"learning_starts": 10_000, "buffer_size": 1_000_000, "batch_size": 256}
@@ -67,7 +67,7 @@ def load_actor(path: str | Path, observation_space, action_space) -> torch.nn.Mo
 
 def save_training_state(model: SAC, directory: Path) -> None:
     """Everything needed to resume: weights, optimizers, replay buffer, counters."""
-    structure, tensors = flatten_state(model.get_parameters())
+    structure, tensors = sb3_state(model)
     buffer = model.replay_buffer
     size = buffer.buffer_size if buffer.full else buffer.pos
     with atomic_path(directory) as tmp:
@@ -77,7 +77,7 @@ def save_training_state(model: SAC, directory: Path) -> None:
                    str(tmp / "replay_buffer.safetensors"))
         counters = {"num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
                     "episode_num": model._episode_num, "buffer_pos": buffer.pos, "buffer_full": buffer.full}
-        (tmp / "state.json").write_text(json.dumps({"parameters": structure, "counters": counters}))
+        (tmp / "state.json").write_text(json.dumps({"state": structure, "counters": counters}))
 
 
 def load_training_state(model: SAC, directory: Path) -> bool:
@@ -87,8 +87,12 @@ def load_training_state(model: SAC, directory: Path) -> bool:
     no buffer, which is too large for the repository: see ``refill_replay_buffer``.
     """
     state = json.loads((directory / "state.json").read_text())
-    model.set_parameters(unflatten_state(state["parameters"], load_file(str(directory / "parameters.safetensors"))),
-                         exact_match=True, device="cpu")
+    tensors = load_file(str(directory / "parameters.safetensors"))
+    if "state" in state:
+        restore_sb3_state(model, state["state"], tensors)
+    else:  # written before the entropy coefficient was saved
+        model.set_parameters(unflatten_state(state["parameters"], tensors), exact_match=True, device="cpu")
+        print(f"{directory} has no entropy coefficient (an older format): it restarts at its initial value")
     counters = state["counters"]
     model.num_timesteps = counters["num_timesteps"]
     model._n_updates = counters["n_updates"]

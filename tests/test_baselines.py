@@ -5,6 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.callbacks import BaseCallback
 
 from baselines import TD3BC, OfflineSAC, OnlineSAC
 from baselines.offline import OBS_STD_EPS, replay_buffer_from
@@ -68,6 +69,53 @@ def test_td3bc_rejects_bad_alpha_and_data_of_the_wrong_width(tiny_hopper):
         OfflineSAC(wide, env.action_space).learn(data, 5, progress_bar=False)
 
 
+class _CutOff(Exception):
+    pass
+
+
+class _CutOffAt(BaseCallback):
+    """Stands for a kill: raises at the given step, after the checkpoints before it were written."""
+
+    def __init__(self, step):
+        super().__init__()
+        self.step = step
+
+    def _on_step(self):
+        if self.model.num_timesteps == self.step:
+            raise _CutOff
+        return True
+
+
+@pytest.mark.parametrize("name", ["td3bc", "sac"])
+def test_cut_off_training_resumes_exactly(name, tiny_hopper, tmp_path):
+    """A learn call killed after its checkpoint at step 20 and resumed ends with the weights of one that ran through."""
+    data, env_id, _ = tiny_hopper
+    build = METHODS[name].build
+    env = gym.make(env_id)
+
+    def model(seed):
+        return build(env.observation_space, env.action_space, env_id, seed, None)
+
+    straight = model(0).learn(data, 40, progress_bar=False)
+    cut = model(0)
+    with pytest.raises(_CutOff):
+        cut.learn(data, 40, callback=_CutOffAt(27), progress_bar=False, checkpoint_dir=tmp_path / "ckpt",
+                  checkpoint_every=20)
+    resumed = model(7).learn(data, 40, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", resume=True,
+                             checkpoint_every=20)
+    assert resumed.num_timesteps == straight.num_timesteps == 40
+    for (key, a), b in zip(straight.policy.state_dict().items(), resumed.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b), key
+    if name == "sac":
+        assert resumed.log_ent_coef.item() == straight.log_ent_coef.item() != 0.0
+
+    with pytest.raises(ValueError, match="was made with"):  # another configuration
+        TD3BC(env.observation_space, env.action_space, alpha=1.0, seed=0).learn(
+            data, 40, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", resume=True)
+    with pytest.raises(ValueError, match="needs the checkpoint_dir"):
+        model(0).learn(data, 40, progress_bar=False, resume=True)
+
+
 def test_load_rejects_another_class_and_a_missing_dir(tiny_hopper, tmp_path):
     data, env_id, _ = tiny_hopper
     model = train_method("bc", env_id, data, steps=2, seed=0)
@@ -93,6 +141,19 @@ def test_online_sac_trains_on_the_masked_env_and_round_trips(frame_stack, tmp_pa
         OnlineSAC.load(tmp_path / "sac", env=gym.make("Hopper-v5"))
     obs = np.random.default_rng(0).normal(size=(3, 9))
     np.testing.assert_array_equal(_actions(model, obs), _actions(loaded, obs))
+
+
+def test_online_sac_cut_off_resumes_from_its_checkpoint(tmp_path):
+    env_id = "pomdp_envs/Hopper-D2-v0"
+    model = OnlineSAC(env_id, seed=0, learning_starts=20, batch_size=32)
+    with pytest.raises(_CutOff):
+        model.learn(60, callback=_CutOffAt(50), checkpoint_dir=tmp_path / "ckpt", checkpoint_every=40)
+    resumed = OnlineSAC(env_id, seed=1, learning_starts=20, batch_size=32)
+    resumed.learn(60, checkpoint_dir=tmp_path / "ckpt", resume=True, checkpoint_every=40)
+    # SB3 calls back before it stores the step's transition: the checkpoint at 40 holds 39, then 20 more.
+    assert resumed.num_timesteps == 60 and resumed.replay_buffer.pos == 59
+    np.testing.assert_array_equal(resumed.replay_buffer.observations[:39], model.replay_buffer.observations[:39])
+    assert resumed._n_updates == 19 + 20  # the updates after steps 21-39, then one per new step
 
 
 def test_online_sac_predict_stacks_frames_as_the_training_wrapper_does():

@@ -9,6 +9,8 @@ from offline_data.behavior import load_training_state, make_sac, refill_replay_b
 def test_training_state_round_trip_and_resume_without_the_buffer(tmp_path):
     model = make_sac("Hopper", seed=0)
     model.learn(300)
+    with torch.no_grad():
+        model.log_ent_coef.fill_(-1.5)  # as if trained: get_parameters() alone would lose it
     save_training_state(model, tmp_path / "state")
 
     restored = make_sac("Hopper", seed=1)
@@ -18,6 +20,8 @@ def test_training_state_round_trip_and_resume_without_the_buffer(tmp_path):
     np.testing.assert_array_equal(restored.replay_buffer.observations[:300], model.replay_buffer.observations[:300])
     for (name, a), b in zip(model.policy.state_dict().items(), restored.policy.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
+    assert restored.log_ent_coef.item() == -1.5
+    assert restored.ent_coef_optimizer.param_groups[0]["params"][0] is restored.log_ent_coef
 
     (tmp_path / "state" / "replay_buffer.safetensors").unlink()  # as shipped in the repository
     shipped = make_sac("Hopper", seed=2)

@@ -59,6 +59,27 @@ def test_a_failed_run_is_reported_and_the_others_finish(tiny_hopper, tmp_path):
     assert rows[2].startswith("| hopper-medium (D2) |") and rows[3].startswith("| hopper-online (D2) | – |")
 
 
+def test_a_run_cut_off_after_training_resumes_from_its_checkpoint(tiny_hopper, tmp_path, monkeypatch):
+    """The checkpoint a cut-off run left is where its rerun starts; the finished run removes it."""
+    from baselines import TD3BC
+    from benchmarking.methods import train_method
+    from benchmarking.runs import run_one
+
+    data, _, root = tiny_hopper
+    spec = _specs(("td3bc",))[0]
+    straight = run_one(spec, tmp_path / "straight", root)
+    train_method(spec.method, spec.env_id, data, spec.steps, spec.seed, checkpoint_dir=spec.checkpoint_path(
+        tmp_path / "cut"))  # trained and checkpointed, then cut off before its evaluation
+    gradient_steps = []
+    train = TD3BC.train
+    monkeypatch.setattr(TD3BC, "train", lambda self, *a, **k: gradient_steps.append(1) or train(self, *a, **k))
+    resumed = run_one(spec, tmp_path / "cut", root)
+    assert not gradient_steps  # all its steps were in the checkpoint
+    assert resumed["scores"]["returns"] == straight["scores"]["returns"]
+    assert not spec.checkpoint_path(tmp_path / "cut").exists()
+    assert not spec.checkpoint_path(tmp_path / "straight").exists()
+
+
 def test_online_methods_take_no_dataset_and_get_one_run_per_seed():
     with pytest.raises(ValueError, match="learns online"):
         RunSpec("sac_online", "Hopper", "medium", "D2", 0, steps=10)
