@@ -167,3 +167,27 @@ def read_manifest(path: Path) -> list[CheckpointRecord]:
     if not path.exists():
         return []
     return [CheckpointRecord(**row) for row in json.loads(path.read_text())]
+
+
+def merge_rerun(run_dir: Path, rerun_dir: Path) -> list[CheckpointRecord]:
+    """Add to ``run_dir``'s manifest the checkpoints of ``rerun_dir``: a rerun of the same task and
+    seed with denser checkpoints (say every 5k steps where the medium policy lies). Refused unless
+    the two runs saved byte-identical actors at every step they share, that is unless the rerun
+    retraced the run (SAC with one torch thread on the CPU is deterministic for a seed)."""
+    records = {r.steps: r for r in read_manifest(run_dir / "manifest.json")}
+    extra = read_manifest(rerun_dir / "manifest.json")
+    shared = [r for r in extra if r.steps in records]
+    if not shared:
+        raise ValueError(f"{rerun_dir} and {run_dir} share no checkpoint step: nothing shows that they are one run")
+    for r in shared:
+        if (rerun_dir / r.file).read_bytes() != (run_dir / records[r.steps].file).read_bytes():
+            raise ValueError(f"the actors at {r.steps} steps differ between {run_dir} and {rerun_dir}: "
+                             f"the rerun did not retrace the run, so its checkpoints are not the run's")
+    for r in extra:
+        if r.steps not in records:
+            (run_dir / r.file).parent.mkdir(parents=True, exist_ok=True)
+            (run_dir / r.file).write_bytes((rerun_dir / r.file).read_bytes())
+            records[r.steps] = r
+    merged = sorted(records.values(), key=lambda r: r.steps)
+    write_json(run_dir / "manifest.json", [asdict(r) for r in merged])
+    return merged

@@ -5,6 +5,7 @@ checkpoints that datasets are collected from.
     python scripts/train_behavior.py train --task Hopper --total-steps 1000000 --resume
     python scripts/train_behavior.py export --task Hopper
     python scripts/train_behavior.py table      # the shipped checkpoints, as the README's table
+    python scripts/train_behavior.py merge --task Hopper --rerun runs/behavior_fine   # denser early checkpoints
 
 ``train`` writes actors, manifest.json and a resumable state under
 runs/behavior/<task>/; ``export`` copies the actors, the run's manifest and the
@@ -29,6 +30,7 @@ from offline_data.behavior import (
     CheckpointCallback,
     load_training_state,
     make_sac,
+    merge_rerun,
     read_manifest,
     refill_replay_buffer,
 )
@@ -87,6 +89,13 @@ def export(args) -> None:
         print(f"  {name}: {asdict(chosen[name])}")
 
 
+def merge(args) -> None:
+    """Add a rerun's denser checkpoints (same seed, e.g. ``--checkpoint-every 5000 --total-steps 60000
+    --out runs/behavior_fine``) to the run, so that medium can be chosen closer to a third of expert."""
+    merged = merge_rerun(Path(args.out) / args.task, Path(args.rerun) / args.task)
+    print(f"{args.task}: {len(merged)} checkpoints; run export to ship them")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -103,9 +112,13 @@ def main(argv=None) -> None:
     e = sub.add_parser("export")
     e.add_argument("--task", required=True)
     e.add_argument("--out", default="runs/behavior")
+    m = sub.add_parser("merge", help="add a same-seed rerun's denser checkpoints to the run")
+    m.add_argument("--task", required=True)
+    m.add_argument("--rerun", required=True, help="the rerun's --out")
+    m.add_argument("--out", default="runs/behavior")
     sub.add_parser("table", help="print the shipped checkpoints as a markdown table")
     args = parser.parse_args(argv)
-    {"train": train, "export": export, "table": lambda _: print(markdown_table())}[args.command](args)
+    {"train": train, "export": export, "merge": merge, "table": lambda _: print(markdown_table())}[args.command](args)
 
 
 if __name__ == "__main__":

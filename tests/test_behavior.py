@@ -48,3 +48,37 @@ def test_shipped_manifest_is_consistent_and_tabled():
         assert chosen["medium_replay"][-1]["steps"] == chosen["medium"]["steps"]
         assert chosen["medium"]["return_mean"] < chosen["expert"]["return_mean"]
         assert f"| {task} | expert | {chosen['expert']['steps']:,} |" in table
+
+
+def test_merge_rerun_adds_denser_checkpoints_only_when_the_rerun_retraced_the_run(tmp_path):
+    from dataclasses import asdict
+
+    import pytest
+
+    from offline_data.behavior import CheckpointRecord, merge_rerun, read_manifest
+    from offline_data.safe_io import write_json
+
+    def run(name, steps, weights):
+        directory = tmp_path / name
+        (directory / "actors").mkdir(parents=True)
+        records = []
+        for step in steps:
+            file = f"actors/step_{step:09d}.safetensors"
+            (directory / file).write_bytes(weights(step))
+            records.append(CheckpointRecord(step, file, float(step), 1.0, 10, 0.0, 0, f"train {name}"))
+        write_json(directory / "manifest.json", [asdict(r) for r in records])
+        return directory
+
+    main = run("main", [20, 40, 60], lambda s: b"w%d" % s)
+    fine = run("fine", [5, 10, 15, 20, 25], lambda s: b"w%d" % s)
+    merged = merge_rerun(main, fine)
+    assert [r.steps for r in merged] == [5, 10, 15, 20, 25, 40, 60]
+    assert [r.steps for r in read_manifest(main / "manifest.json")] == [5, 10, 15, 20, 25, 40, 60]
+    assert (main / "actors/step_000000025.safetensors").read_bytes() == b"w25"
+    assert merged[3].command == "train main"  # a shared step keeps the run's own record
+
+    other = run("other", [10, 20], lambda s: b"x%d" % s)
+    with pytest.raises(ValueError, match="did not retrace"):
+        merge_rerun(main, other)
+    with pytest.raises(ValueError, match="share no checkpoint"):
+        merge_rerun(main, run("late", [80], lambda s: b"w%d" % s))
