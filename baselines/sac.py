@@ -81,9 +81,9 @@ class OnlineSAC(SAC):
             callback = [*(callback if isinstance(callback, list) else [callback] if callback else []),
                         _SaveTrainingState(Path(checkpoint_dir), checkpoint_every)]
         remaining = total_timesteps - self.num_timesteps if resumed else total_timesteps
+        reset = kwargs.pop("reset_num_timesteps", True) and not resumed
         if remaining > 0:
-            super().learn(remaining, callback=callback, progress_bar=progress_bar, reset_num_timesteps=not resumed,
-                          **kwargs)
+            super().learn(remaining, callback=callback, progress_bar=progress_bar, reset_num_timesteps=reset, **kwargs)
         if checkpoint_dir is not None and remaining > 0:
             save_training_state(self, Path(checkpoint_dir))
         return self
