@@ -133,7 +133,7 @@ class CheckpointCallback(BaseCallback):
 
     def __init__(self, task: str, run_dir: Path, every: int, seed: int, eval_seed: int = 10_000):
         super().__init__()
-        self.task, self.run_dir, self.every, self.seed = task, run_dir, every, seed
+        self.task, self.run_dir, self.every, self.seed, self.eval_seed = task, run_dir, every, seed, eval_seed
         self.eval_env = make_vec_env(source_env_id(task), n_envs=EVAL_EPISODES, seed=eval_seed)
         self.manifest_path = run_dir / "manifest.json"
         self.records = read_manifest(self.manifest_path)
@@ -144,6 +144,9 @@ class CheckpointCallback(BaseCallback):
         return True
 
     def checkpoint(self) -> CheckpointRecord:
+        # The same episodes for every checkpoint: without reseeding, which episodes a checkpoint met
+        # would depend on how many evaluations came before it (on --checkpoint-every).
+        self.eval_env.seed(self.eval_seed)
         returns, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=EVAL_EPISODES,
                                      deterministic=True, return_episode_rewards=True)
         steps = self.num_timesteps

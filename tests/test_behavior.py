@@ -82,3 +82,17 @@ def test_merge_rerun_adds_denser_checkpoints_only_when_the_rerun_retraced_the_ru
         merge_rerun(main, other)
     with pytest.raises(ValueError, match="share no checkpoint"):
         merge_rerun(main, run("late", [80], lambda s: b"w%d" % s))
+
+
+def test_every_checkpoint_is_evaluated_on_the_same_episodes(tmp_path):
+    from offline_data.behavior import CheckpointCallback
+
+    from stable_baselines3.common.logger import Logger
+
+    model = make_sac("Hopper", seed=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    callback = CheckpointCallback("Hopper", tmp_path / "run", every=1000, seed=0)
+    callback.init_callback(model)
+    first, second = callback.checkpoint(), callback.checkpoint()
+    assert (first.return_mean, first.return_std) == (second.return_mean, second.return_std)
+    assert first.n_episodes == 10 and first.return_std > 0  # ten different episodes
