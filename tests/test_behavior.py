@@ -85,9 +85,9 @@ def test_merge_rerun_adds_denser_checkpoints_only_when_the_rerun_retraced_the_ru
 
 
 def test_every_checkpoint_is_evaluated_on_the_same_episodes(tmp_path):
-    from offline_data.behavior import CheckpointCallback
-
     from stable_baselines3.common.logger import Logger
+
+    from offline_data.behavior import CheckpointCallback
 
     model = make_sac("Hopper", seed=0)
     model.set_logger(Logger(folder=None, output_formats=[]))
