@@ -92,7 +92,10 @@ def export(args) -> None:
 def merge(args) -> None:
     """Add a rerun's denser checkpoints (same seed, e.g. ``--checkpoint-every 5000 --total-steps 60000
     --out runs/behavior_fine``) to the run, so that medium can be chosen closer to a third of expert."""
-    merged = merge_rerun(Path(args.out) / args.task, Path(args.rerun) / args.task)
+    run_dir, shipped = Path(args.out) / args.task, SHIPPED_DIR / args.task
+    if not (run_dir / "manifest.json").exists() and (shipped / "run_manifest.json").exists():
+        _seed_run_from_shipped(shipped, run_dir)  # a new machine: merge into the repository's copy of the run
+    merged = merge_rerun(run_dir, Path(args.rerun) / args.task)
     print(f"{args.task}: {len(merged)} checkpoints; run export to ship them")
 
 
