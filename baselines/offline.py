@@ -123,7 +123,7 @@ class OfflineAlgorithm:
                 self.logger.record("time/gradient_steps", self.num_timesteps)
                 self.logger.dump(self.num_timesteps)
         bar.close()
-        if checkpoint_dir is not None and done < total_steps:
+        if checkpoint_dir is not None and done < total_steps and step % checkpoint_every:  # else just saved
             self._save_training_state(Path(checkpoint_dir), step, data)
         callback.on_training_end()
         self.replay_buffer = None  # the dataset is not part of the model

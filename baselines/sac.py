@@ -128,7 +128,6 @@ class OnlineSAC(SAC):
         return model
 
 
-
 class _SaveTrainingState(BaseCallback):
     """Writes the training state every ``every`` env steps."""
 
