@@ -25,7 +25,9 @@ from baselines.persistence import (
 )
 from futuredd_agent.agent import init_callback
 from futuredd_agent.checkpoint import read_json
+from offline_data.fingerprint import fingerprint
 from offline_data.loading import MaskedDataset, load_masked
+from offline_data.safe_io import recover
 
 #: std floor of observation normalization, as TD3+BC's code uses.
 OBS_STD_EPS = 1e-3
@@ -36,6 +38,12 @@ def dataset_arrays(dataset, mask=None) -> MaskedDataset:
     if isinstance(dataset, MaskedDataset):
         return dataset
     return load_masked(dataset, mask)
+
+
+def dataset_fingerprint(data: MaskedDataset) -> str:
+    """The fingerprint of masked data (``offline_data.fingerprint``), which a training state records."""
+    return fingerprint([data.observations, data.actions, data.rewards, data.terminations, data.truncations,
+                        data.episode_starts, data.episode_ends, data.final_observations])
 
 
 def replay_buffer_from(data: MaskedDataset, observation_space: gym.spaces.Box, action_space: gym.spaces.Box,
@@ -99,7 +107,7 @@ class OfflineAlgorithm:
             raise ValueError(f"dataset gives observations of {dims[0]} dims and actions of {dims[1]}; the model "
                              f"expects {self.observation_space.shape[0]} and {self.action_space.shape[0]}")
         done = 0
-        if resume and (Path(checkpoint_dir) / TRAINER_JSON).exists():
+        if resume and (recover(checkpoint_dir) / TRAINER_JSON).exists():
             done = self._resume(Path(checkpoint_dir), data)
         elif self.normalize_observations:
             self.obs_mean = data.observations.mean(axis=0)
@@ -133,16 +141,20 @@ class OfflineAlgorithm:
         save_training_state(self, directory, {
             "step": step, "num_timesteps": int(self.num_timesteps), "n_updates": int(self._n_updates),
             "kwargs": self._saved_kwargs(), "dataset_steps": int(data.num_steps),
+            "dataset": dataset_fingerprint(data),
             "obs_mean": self.obs_mean.tolist(), "obs_std": self.obs_std.tolist()})
 
     def _resume(self, directory: Path, data: MaskedDataset) -> int:
         """Load the training state in ``directory``; returns the steps its ``learn`` call had done."""
         kwargs = json.loads(json.dumps(self._saved_kwargs()))  # as JSON gives it back (tuples as lists)
         saved = read_json(directory / TRAINER_JSON)
-        if saved.get("kwargs") != kwargs or saved.get("dataset_steps") != data.num_steps:
-            raise ValueError(f"the training state in {directory} was made with {saved.get('kwargs')} on a dataset "
-                             f"of {saved.get('dataset_steps')} steps; this run has {kwargs} and {data.num_steps} "
-                             f"steps: use another checkpoint_dir")
+        if saved.get("kwargs") != kwargs:
+            raise ValueError(f"the training state in {directory} was made with {saved.get('kwargs')}; this run "
+                             f"has {kwargs}: use another checkpoint_dir")
+        if saved.get("dataset") != dataset_fingerprint(data):
+            raise ValueError(f"the training state in {directory} was made on another dataset (fingerprint "
+                             f"{saved.get('dataset')}, {saved.get('dataset_steps')} steps; this one's is "
+                             f"{dataset_fingerprint(data)}, {data.num_steps} steps): use another checkpoint_dir")
         progress = load_training_state(self, directory)
         self.num_timesteps, self._n_updates = progress["num_timesteps"], progress["n_updates"]
         self.obs_mean, self.obs_std = np.asarray(progress["obs_mean"]), np.asarray(progress["obs_std"])

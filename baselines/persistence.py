@@ -24,7 +24,7 @@ from futuredd_agent.checkpoint import (
     versions,
     write_tensors,
 )
-from offline_data.safe_io import atomic_path
+from offline_data.safe_io import atomic_path, recover
 from offline_data.torch_state import restore_sb3_state, sb3_state
 
 WEIGHTS, BASELINE_JSON = "weights.safetensors", "baseline.json"
@@ -53,7 +53,7 @@ def save_baseline(model, path: str | Path, extra: dict[str, Any]) -> None:
 def read_baseline(path: str | Path, expected_class: str | None = None,
                   env: gym.Env | None = None) -> tuple[dict[str, Any], gym.spaces.Box, gym.spaces.Box]:
     """The JSON and spaces of a saved baseline, checked against ``expected_class`` and ``env``."""
-    path = Path(path)
+    path = recover(path)  # a save cut off mid-swap leaves the previous version
     if not path.is_dir():
         raise FileNotFoundError(f"{path} is not a saved baseline (expected a directory with {BASELINE_JSON})")
     meta = read_json(path / BASELINE_JSON)

@@ -22,6 +22,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from baselines.offline import OfflineAlgorithm
 from baselines.persistence import load_weights, read_baseline, save_baseline
+from offline_data.safe_io import recover
 
 
 class OfflineSAC(OfflineAlgorithm, SAC):
@@ -74,7 +75,7 @@ class OnlineSAC(SAC):
 
         if resume and checkpoint_dir is None:
             raise ValueError("resume=True needs the checkpoint_dir to resume from")
-        resumed = resume and (Path(checkpoint_dir) / "state.json").exists()
+        resumed = resume and (recover(checkpoint_dir) / "state.json").exists()
         if resumed:
             load_training_state(self, Path(checkpoint_dir))
         if checkpoint_dir is not None:

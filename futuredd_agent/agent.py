@@ -31,7 +31,8 @@ from futuredd_agent.checkpoint import (
 from futuredd_agent.config import FutureDDConfig, make_config
 from futuredd_agent.data import Episodes, Normalizer, WindowSampler, episodes_from
 from futuredd_agent.model import FutureDDModel
-from offline_data.safe_io import atomic_path
+from offline_data.fingerprint import fingerprint
+from offline_data.safe_io import atomic_path, recover
 from offline_data.torch_state import flatten_state, unflatten_state
 
 #: predict's defaults that an agent carries, and saves; each can be overridden per call.
@@ -135,11 +136,12 @@ class FutureDD:
         full-state episode dicts.
         """
         episodes = self.masked_episodes(dataset, mask)
+        self._dataset_fingerprint = episodes_fingerprint(episodes)  # a training state records it
         checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         if resume:
             if checkpoint_dir is None:
                 raise ValueError("resume=True needs the checkpoint_dir to resume from")
-            if (checkpoint_dir / TRAINER_JSON).exists():
+            if (recover(checkpoint_dir) / TRAINER_JSON).exists():
                 self._load_training_state(checkpoint_dir)
         if self.obs_normalizer is None:
             self.obs_normalizer = Normalizer.fit(np.concatenate(episodes.observations))
@@ -293,7 +295,7 @@ class FutureDD:
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None) -> FutureDD:
         """Load a saved agent; with ``env``, check that its spaces match the checkpoint's."""
-        path = Path(path)
+        path = recover(path)  # a save cut off mid-swap leaves the previous version
         if not path.is_dir():
             raise FileNotFoundError(f"{path} is not a saved FutureDD agent (expected a directory with {AGENT_JSON})")
         meta = read_json(path / AGENT_JSON)
@@ -331,30 +333,48 @@ class FutureDD:
         return agent
 
     def _save_training_state(self, directory: Path) -> None:
-        """The agent plus optimizer and RNG states: resuming continues exactly."""
+        """The agent plus optimizer and RNG states, and the fingerprint of the data: resuming continues
+        exactly, on the same data."""
         structure, optimizer_tensors = flatten_state(self.optimizer.state_dict(), "optimizer")
         with atomic_path(directory) as tmp:
             tmp.mkdir()
             write_tensors(tmp / WEIGHTS, self._weights())
             (tmp / AGENT_JSON).write_text(json.dumps(self._agent_json(), indent=2))
             write_tensors(tmp / TRAINER_WEIGHTS, {**optimizer_tensors, "torch_rng": torch.get_rng_state()})
-            trainer = {"optimizer": structure, "data_rng": self._data_rng.bit_generator.state}
+            trainer = {"optimizer": structure, "data_rng": self._data_rng.bit_generator.state,
+                       "dataset": self._dataset_fingerprint}
             (tmp / TRAINER_JSON).write_text(json.dumps(trainer))
 
     def _load_training_state(self, directory: Path) -> None:
-        meta = read_json(directory / AGENT_JSON)
-        if FutureDDConfig.from_dict(meta["config"]) != self.config:
-            raise ValueError(f"the checkpoint in {directory} was trained with another config")
-        weights = read_tensors(directory / WEIGHTS)
+        """Every file is read and checked before anything is loaded: a state of another config or
+        dataset, or a corrupt one, is a ValueError and leaves the agent as it was."""
+        meta, trainer = read_json(directory / AGENT_JSON), read_json(directory / TRAINER_JSON)
+        weights, tensors = read_tensors(directory / WEIGHTS), read_tensors(directory / TRAINER_WEIGHTS)
+        try:
+            config = FutureDDConfig.from_dict(meta["config"])
+            obs_normalizer, num_timesteps = Normalizer.from_dict(meta["obs_normalizer"]), int(meta["num_timesteps"])
+            optimizer_state = unflatten_state(trainer["optimizer"], tensors)
+            torch_rng, data_rng, dataset = tensors["torch_rng"], trainer["data_rng"], trainer.get("dataset")
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"the training state in {directory} is corrupt: {err!r}") from err
+        if config != self.config:
+            raise ValueError(f"the checkpoint in {directory} was trained with another config: use another "
+                             f"checkpoint_dir, or build the agent with its config")
+        if dataset != self._dataset_fingerprint:
+            raise ValueError(f"the checkpoint in {directory} was trained on another dataset (fingerprint "
+                             f"{dataset}; this one's is {self._dataset_fingerprint}): use another checkpoint_dir")
         load_state_strict(self.model, weights, "model.", directory / WEIGHTS)
         load_state_strict(self.ema, weights, "ema.", directory / WEIGHTS)
-        self.obs_normalizer = Normalizer.from_dict(meta["obs_normalizer"])
-        self.num_timesteps = int(meta["num_timesteps"])
-        tensors = read_tensors(directory / TRAINER_WEIGHTS)
-        trainer = read_json(directory / TRAINER_JSON)
-        self.optimizer.load_state_dict(unflatten_state(trainer["optimizer"], tensors))
-        torch.set_rng_state(tensors["torch_rng"])
-        self._data_rng.bit_generator.state = trainer["data_rng"]
+        self.obs_normalizer, self.num_timesteps = obs_normalizer, num_timesteps
+        self.optimizer.load_state_dict(optimizer_state)
+        torch.set_rng_state(torch_rng)
+        self._data_rng.bit_generator.state = data_rng
+
+
+def episodes_fingerprint(episodes: Episodes) -> str:
+    """The fingerprint of masked episodes (``offline_data.fingerprint``)."""
+    return fingerprint([*episodes.observations, *episodes.actions, *episodes.rewards,
+                        np.asarray(episodes.terminated, dtype=bool)])
 
 
 def init_callback(model, callback) -> BaseCallback:

@@ -35,12 +35,13 @@ from offline_data.behavior import (
     refill_replay_buffer,
 )
 from offline_data.checkpoints import SHIPPED_DIR, markdown_table, select_checkpoints, update_shipped_manifest
+from offline_data.safe_io import recover
 
 
 def train(args) -> None:
     torch.set_num_threads(args.threads)
     run_dir = Path(args.out) / args.task
-    resume_dir = run_dir / "resume"
+    resume_dir = recover(run_dir / "resume")  # a save cut off mid-swap leaves the previous version
     if run_dir.exists() and not args.resume and read_manifest(run_dir / "manifest.json"):
         raise SystemExit(f"{run_dir} already holds a run: pass --resume to continue it, or remove it")
     model = make_sac(args.task, args.seed)

@@ -1,11 +1,15 @@
 """A tiny FutureDD training run in its own process, for the kill-and-resume test.
 
-    python tests/agent_job.py CHECKPOINT_DIR TOTAL_STEPS [--resume]
+    python tests/agent_job.py CHECKPOINT_DIR TOTAL_STEPS [--resume] [--seed S] [--wait-after N]
+
+It prints ``start N`` when training starts (N: the step it starts from, after any
+resume) and ``checkpoint N`` after each checkpoint is written. With
+``--wait-after N`` it then waits for a line on stdin after checkpoint N, so that a
+test can kill it at a known step without sleeping or polling.
 """
 
-import os
+import argparse
 import sys
-import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -14,6 +18,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 
 from conftest import random_episodes  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
 from futuredd_agent import FutureDD  # noqa: E402
 
@@ -34,16 +39,35 @@ def tiny_episodes():
     return random_episodes(n_episodes=4)
 
 
-if __name__ == "__main__":
-    torch.set_num_threads(1)
-    checkpoint_dir, total = sys.argv[1], int(sys.argv[2])
-    delay = float(os.environ.get("FUTUREDD_TEST_STEP_DELAY", 0))
+class Handshake(BaseCallback):
+    """Prints where training starts and each checkpoint it has written; touches no RNG."""
 
-    def slow_down(_locals, _globals):  # touches no RNG: the run stays the same, only slower
-        time.sleep(delay)
+    def __init__(self, wait_after: int | None):
+        super().__init__()
+        self.wait_after = wait_after
+
+    def _on_training_start(self) -> None:
+        print(f"start {self.model.num_timesteps}", flush=True)
+
+    def _on_step(self) -> bool:
+        step = self.model.num_timesteps
+        if step % TINY["checkpoint_every"] == 0:  # learn writes the checkpoint before it calls back
+            print(f"checkpoint {step}", flush=True)
+            if step == self.wait_after:
+                sys.stdin.readline()
         return True
 
-    agent = tiny_agent()
-    agent.learn(tiny_episodes(), total_steps=total, progress_bar=False, checkpoint_dir=checkpoint_dir,
-                resume="--resume" in sys.argv, callback=slow_down if delay else None)
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser()
+    parser.add_argument("checkpoint_dir")
+    parser.add_argument("total", type=int)
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--wait-after", type=int, default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    agent = tiny_agent(seed=args.seed)
+    agent.learn(tiny_episodes(), total_steps=args.total, progress_bar=False, checkpoint_dir=args.checkpoint_dir,
+                resume=args.resume, callback=Handshake(args.wait_after))
     print(f"done {agent.num_timesteps}", flush=True)

@@ -2,6 +2,8 @@
 
 import json
 import os
+import select
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,7 +23,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import pomdp_envs
 from futuredd_agent import FutureDD
-from futuredd_agent.checkpoint import AGENT_JSON, TRAINER_JSON, WEIGHTS
+from futuredd_agent.checkpoint import AGENT_JSON, TRAINER_JSON, TRAINER_WEIGHTS, WEIGHTS
 
 HERE = Path(__file__).parent
 
@@ -213,30 +215,134 @@ def test_an_sb3_callback_can_stop_training(episodes):
     assert agent.num_timesteps == 3
 
 
-def test_kill_9_mid_training_then_resume_matches_an_uninterrupted_run(tmp_path):
-    total = 4 * TINY["checkpoint_every"]
-    env = {**os.environ, "PYTHONPATH": str(HERE.parent)}
+JOB_TIMEOUT = 300  # seconds: a tiny run takes a few; a hung job fails the test instead of hanging it
+
+
+def _job(checkpoint_dir, total, *args):
+    return [sys.executable, HERE / "agent_job.py", checkpoint_dir, str(total), *args]
+
+
+def _job_env():
+    return {**os.environ, "PYTHONPATH": str(HERE.parent)}
+
+
+def _read_until(job, line, timeout):
+    """The lines ``job`` prints up to and including ``line``; fails if it does not print it within ``timeout``."""
+    seen, deadline = [], time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([job.stdout], [], [], deadline - time.monotonic())
+        if not ready:
+            break
+        text = job.stdout.readline()
+        if not text:  # the job ended
+            break
+        seen.append(text.strip())
+        if seen[-1] == line:
+            return seen
+    job.kill()
+    pytest.fail(f"the job did not print {line!r} within {timeout} s; it printed {seen}")
+
+
+def test_kill_9_mid_training_then_resume_into_another_seed_continues_the_killed_run(tmp_path):
+    """The resumed job is built with another seed: only a resume that loads the checkpoint (weights,
+    optimizer, RNGs) can start at the killed step and end with the uninterrupted run's weights."""
+    every = TINY["checkpoint_every"]
+    total, kill_at = 4 * every, 2 * every
     straight = tmp_path / "straight"
-    subprocess.run([sys.executable, HERE / "agent_job.py", straight, str(total)], check=True, env=env,
-                   capture_output=True)
+    subprocess.run(_job(straight, total), check=True, env=_job_env(), capture_output=True, timeout=JOB_TIMEOUT)
 
     killed = tmp_path / "killed"
-    slow = {**env, "FUTUREDD_TEST_STEP_DELAY": "0.3"}  # so that the kill lands well before `total`
-    job = subprocess.Popen([sys.executable, HERE / "agent_job.py", killed, str(total)], env=slow,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (killed / TRAINER_JSON).exists() and time.time() < deadline:
-        time.sleep(0.05)
-    job.send_signal(signal.SIGKILL)
-    job.wait()
-    steps_at_kill = json.loads((killed / AGENT_JSON).read_text())["num_timesteps"]
-    assert 0 < steps_at_kill < total
+    job = subprocess.Popen(_job(killed, total, "--wait-after", str(kill_at)), env=_job_env(), text=True,
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    try:  # the job waits on stdin after its checkpoint at kill_at: the kill lands at a known step
+        printed = _read_until(job, f"checkpoint {kill_at}", JOB_TIMEOUT)
+        job.send_signal(signal.SIGKILL)
+        job.wait(timeout=JOB_TIMEOUT)
+    finally:
+        job.kill()
+        job.stdin.close()
+        job.stdout.close()
+    assert printed == ["start 0", *(f"checkpoint {s}" for s in range(every, kill_at + 1, every))]
+    assert json.loads((killed / AGENT_JSON).read_text())["num_timesteps"] == kill_at
 
-    subprocess.run([sys.executable, HERE / "agent_job.py", killed, str(total), "--resume"], check=True, env=env,
-                   capture_output=True)
+    out = subprocess.run(_job(killed, total, "--resume", "--seed", "1"), check=True, env=_job_env(),
+                         capture_output=True, text=True, timeout=JOB_TIMEOUT).stdout.split("\n")
+    assert out[0] == f"start {kill_at}" and f"done {total}" in out
     resumed, uninterrupted = load_file(str(killed / WEIGHTS)), load_file(str(straight / WEIGHTS))
     assert resumed.keys() == uninterrupted.keys()
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in resumed)
+
+
+class _Killed(BaseException):
+    """Stands for a kill -9 (BaseException: nothing on the way catches it)."""
+
+
+class _StartStep(BaseCallback):
+    def _on_training_start(self):
+        self.start = self.model.num_timesteps
+
+    def _on_step(self):
+        return True
+
+
+def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_checkpoint(episodes, tmp_path,
+                                                                                        monkeypatch):
+    """atomic_path swaps a directory by two renames; a kill between them leaves only `.ckpt.old`,
+    which resume must find rather than silently start again from step 0."""
+    import offline_data.safe_io as safe_io
+
+    every, ckpt = TINY["checkpoint_every"], tmp_path / "ckpt"
+    tiny_agent().learn(episodes, total_steps=every, progress_bar=False, checkpoint_dir=ckpt)
+    replace, calls = os.replace, []
+
+    def killed_between_the_renames(src, dst):
+        calls.append(dst)
+        if len(calls) == 2:  # the new version's rename into place
+            raise _Killed
+        return replace(src, dst)
+
+    monkeypatch.setattr(safe_io.os, "replace", killed_between_the_renames)
+    with pytest.raises(_Killed):
+        tiny_agent().learn(episodes, total_steps=2 * every, progress_bar=False, checkpoint_dir=ckpt, resume=True)
+    monkeypatch.undo()
+    assert not ckpt.exists() and (tmp_path / ".ckpt.old" / TRAINER_JSON).is_file()
+
+    start = _StartStep()
+    resumed = tiny_agent(seed=1).learn(episodes, total_steps=every + 1, progress_bar=False, checkpoint_dir=ckpt,
+                                       resume=True, callback=start)
+    assert start.start == every and resumed.num_timesteps == every + 1
+
+
+def test_resume_refuses_another_config_another_dataset_and_corrupt_files(episodes, tmp_path):
+    every, ckpt = TINY["checkpoint_every"], tmp_path / "ckpt"
+    tiny_agent().learn(episodes, total_steps=every, progress_bar=False, checkpoint_dir=ckpt)
+    env = gym.make("pomdp_envs/Hopper-D2-v0")
+    wider = FutureDD(env.observation_space, env.action_space, config="cpu", mask=tiny_agent().mask,
+                     **{**TINY, "unet_dim": 16})
+    with pytest.raises(ValueError, match="trained with another config"):
+        wider.learn(episodes, total_steps=2 * every, progress_bar=False, checkpoint_dir=ckpt, resume=True)
+    # the same size and shapes, one reward changed: only a fingerprint of the data tells them apart
+    changed = [dict(e) for e in episodes]
+    changed[0]["rewards"] = changed[0]["rewards"].copy()
+    changed[0]["rewards"][0] += 1.0
+    for other in (changed, episodes[:-1]):
+        agent = tiny_agent()
+        with pytest.raises(ValueError, match="trained on another dataset"):
+            agent.learn(other, total_steps=2 * every, progress_bar=False, checkpoint_dir=ckpt, resume=True)
+        assert agent.num_timesteps == 0
+    damage = ((TRAINER_JSON, "{ truncated"), (TRAINER_JSON, "{}"), (TRAINER_WEIGHTS, "not tensors"))
+    for i, (name, garbage) in enumerate(damage):
+        corrupt = tmp_path / f"corrupt-{i}"
+        shutil.copytree(ckpt, corrupt)
+        (corrupt / name).write_text(garbage)
+        agent = tiny_agent()
+        before = _weights(agent)
+        with pytest.raises(ValueError, match="corrupt"):
+            agent.learn(episodes, total_steps=2 * every, progress_bar=False, checkpoint_dir=corrupt, resume=True)
+        assert agent.num_timesteps == 0 and all(torch.equal(before[k], v) for k, v in _weights(agent).items())
+    resumed = tiny_agent().learn(episodes, total_steps=every + 1, progress_bar=False, checkpoint_dir=ckpt,
+                                 resume=True)
+    assert resumed.num_timesteps == every + 1
 
 
 def test_learn_takes_a_minari_id_a_minari_dataset_or_masked_arrays_alike(episodes, tmp_path, monkeypatch):

@@ -1,6 +1,10 @@
 """Every baseline trains a few steps on a tiny masked dataset, evaluates through
 the harness, and survives save/load with identical actions."""
 
+import dataclasses
+import os
+import shutil
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -114,6 +118,51 @@ def test_cut_off_training_resumes_exactly(name, tiny_hopper, tmp_path):
             data, 40, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", resume=True)
     with pytest.raises(ValueError, match="needs the checkpoint_dir"):
         model(0).learn(data, 40, progress_bar=False, resume=True)
+
+
+def test_a_training_state_of_another_dataset_or_a_corrupt_one_is_refused(tiny_hopper, tmp_path):
+    data, env_id, _ = tiny_hopper
+    env = gym.make(env_id)
+    ckpt = tmp_path / "ckpt"
+
+    def bc():
+        return TD3BC(env.observation_space, env.action_space, alpha=0.0, policy_delay=1, seed=0)
+
+    bc().learn(data, 4, progress_bar=False, checkpoint_dir=ckpt, checkpoint_every=2)
+    same_size = dataclasses.replace(data, rewards=data.rewards + 1.0)  # the step count cannot tell them apart
+    with pytest.raises(ValueError, match="made on another dataset"):
+        bc().learn(same_size, 8, progress_bar=False, checkpoint_dir=ckpt, resume=True, checkpoint_every=2)
+    for name in ("trainer.json", "trainer.safetensors"):
+        corrupt = tmp_path / f"corrupt-{name}"
+        shutil.copytree(ckpt, corrupt)
+        (corrupt / name).write_text("{ truncated")
+        with pytest.raises(ValueError, match="corrupt"):
+            bc().learn(data, 8, progress_bar=False, checkpoint_dir=corrupt, resume=True, checkpoint_every=2)
+    assert bc().learn(data, 5, progress_bar=False, checkpoint_dir=ckpt, resume=True).num_timesteps == 5
+
+
+def test_a_save_cut_between_its_two_renames_leaves_the_previous_version_loadable(tiny_hopper, tmp_path,
+                                                                                  monkeypatch):
+    import offline_data.safe_io as safe_io
+
+    data, env_id, _ = tiny_hopper
+    first = train_method("bc", env_id, data, steps=2, seed=0)
+    first.save(tmp_path / "bc")
+    replace = os.replace
+
+    def cut_before_the_second_rename(src, dst):
+        if not str(dst).endswith(".old"):
+            raise _CutOff
+        return replace(src, dst)
+
+    monkeypatch.setattr(safe_io.os, "replace", cut_before_the_second_rename)
+    with pytest.raises(_CutOff):  # killed after the old version moved aside, before the new one moved in
+        train_method("bc", env_id, data, steps=4, seed=0).save(tmp_path / "bc")
+    monkeypatch.undo()
+    assert not (tmp_path / "bc").exists()
+    loaded = TD3BC.load(tmp_path / "bc")
+    assert loaded.num_timesteps == 2
+    np.testing.assert_array_equal(_actions(loaded, data.observations[:5]), _actions(first, data.observations[:5]))
 
 
 def test_load_rejects_another_class_and_a_missing_dir(tiny_hopper, tmp_path):
