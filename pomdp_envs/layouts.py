@@ -8,6 +8,7 @@ are resolved against a layout, never against hard-coded indices.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -20,6 +21,8 @@ class ObservationLayout:
 
     ``key`` is set when the observation is a dict and only ``obs[key]`` is
     masked (the Gymnasium-Robotics mazes keep their goal keys untouched).
+    ``root_velocity_copies`` are dims outside the velocity block that restate
+    the root's two linear velocities (Humanoid's ``cvel``); D2 drops them too.
     """
 
     size: int
@@ -27,6 +30,7 @@ class ObservationLayout:
     position: tuple[int, ...]
     velocity: tuple[int, ...]
     key: str | None = None
+    root_velocity_copies: tuple[int, ...] = ()
 
     def __post_init__(self):
         covered = sorted(i for _, idx in self.groups for i in idx)
@@ -55,7 +59,8 @@ class ObservationLayout:
 
     @property
     def root_linear_velocity(self) -> tuple[int, ...]:
-        """The first two velocity dims: the root's two linear velocities.
+        """Every dim that holds the root's two linear velocities: the first two
+        velocity dims, and their copies elsewhere (``root_velocity_copies``).
 
         For the MuJoCo and dm_control tasks the root joint comes first in
         ``qvel``. That is x and z for the planar walkers (Hopper, Walker2d,
@@ -63,7 +68,7 @@ class ObservationLayout:
         has a single linear dof (the cart-poles, Reacher, Finger) lose their
         first two velocity dims instead; see the README.
         """
-        return self.velocity[:2]
+        return tuple(sorted({*self.velocity[:2], *self.root_velocity_copies}))
 
 
 def _contiguous_groups(sizes: Mapping[str, int]) -> tuple[tuple[str, tuple[int, ...]], ...]:
@@ -110,7 +115,18 @@ def _structure_layout(
             f"observation_structure {sizes} sums to {layout.size} dims, "
             f"but the observation has {n_obs}"
         )
+    if "cvel" in layout.group_names:
+        layout = dataclasses.replace(layout, root_velocity_copies=_cvel_linear_xy(layout.group("cvel")))
     return layout
+
+
+def _cvel_linear_xy(cvel: tuple[int, ...]) -> tuple[int, ...]:
+    """MuJoCo's ``cvel`` is one (rotation x, y, z; translation x, y, z) row per body, in world axes, taken
+    at the root's subtree centre of mass. Every body of the tree moves with the root, so every row's
+    translation x, y holds the root's x, y velocity (exactly, when the root only translates): all of them."""
+    if len(cvel) % 6:
+        raise ValueError(f"cvel has {len(cvel)} dims, not 6 per body")
+    return tuple(cvel[row + offset] for row in range(0, len(cvel), 6) for offset in (3, 4))
 
 
 def inverted_double_pendulum_layout(env) -> ObservationLayout:

@@ -1,13 +1,16 @@
 """The mask: resolution from layouts, offline/online equality, and bad configuration."""
 
+from pathlib import Path
+
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 from conftest import BASE_TASKS, rollout, stack
 
 import pomdp_envs
 from pomdp_envs import PRESETS, ObservationMask
-from pomdp_envs.tasks import MUJOCO
+from pomdp_envs.tasks import DM_CONTROL, MUJOCO
 
 OFFLINE_CHECKED_MASKS = [*PRESETS, "random:2", "keep:0-1", "drop:0"]
 
@@ -32,27 +35,200 @@ def test_offline_mask_equals_the_masked_env_on_real_rollouts(task, make):
             assert online.tobytes() == offline.tobytes(), spec
 
 
-@pytest.mark.parametrize("task", ["Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid", "Swimmer"])
-def test_d2_drops_exactly_the_root_linear_velocities(task):
-    """Set one root translational velocity at a time in the simulator and find it in the observation."""
-    env, layout = pomdp_envs.make_base_env(task)
+#: Contact and force readings: they respond to a velocity through the contacts (a sliding foot's friction)
+#: but do not restate it, so D2 keeps them; only these kept groups may move when the root's velocity does.
+FORCE_GROUPS = {"cfrc_ext", "qfrc_constraint", "touch", "force_torque", "imu"}
+#: The README's tasks whose root has a single linear dof or none: D2 drops their first two velocity dims.
+NO_PLANAR_ROOT = {"InvertedPendulum", "InvertedDoublePendulum", "cartpole-swingup", "reacher-easy", "finger-spin"}
+
+
+class Simulator:
+    """A base task's simulator state in, its full flat observation out, read without the package's layouts:
+    MuJoCo's ``_get_obs``, the maze's own ``_get_obs``, or dm_control's observation dict flattened in the
+    Dict space's (sorted) key order."""
+
+    def __init__(self, task):
+        self.task = task
+        self.env, self.layout = pomdp_envs.make_base_env(task)
+        family = pomdp_envs.BASE_TASKS[task].family
+        self.dm = self.env.unwrapped._env if family == DM_CONTROL else None
+        unwrapped = self.env.unwrapped
+        self.inner = getattr(unwrapped, "point_env", None) or getattr(unwrapped, "ant_env", None)
+        self.inner = self.inner.unwrapped if self.inner is not None else None
+        self.env.reset(seed=0)
+        self.env.action_space.seed(0)
+
+    @property
+    def model(self):
+        return self.dm.physics.model.ptr if self.dm else (self.inner or self.env.unwrapped).model
+
+    def state(self):
+        data = self.dm.physics.data if self.dm else (self.inner or self.env.unwrapped).data
+        return np.array(data.qpos), np.array(data.qvel)
+
+    def observe(self, qpos, qvel) -> np.ndarray:
+        if self.dm:
+            physics = self.dm.physics
+            with physics.reset_context():
+                physics.data.qpos[:], physics.data.qvel[:] = qpos, qvel
+            obs = self.dm.task.get_observation(physics)
+            return np.concatenate([np.asarray(obs[k], dtype=np.float64).ravel() for k in sorted(obs)])
+        sim = self.inner or self.env.unwrapped
+        sim.set_state(qpos, qvel)
+        mujoco.mj_rnePostConstraint(sim.model, sim.data)  # cfrc_ext, as Gymnasium's step computes it
+        if self.inner is None:
+            return sim._get_obs()
+        inner_obs = sim._get_obs()
+        inner_obs = inner_obs[0] if isinstance(inner_obs, tuple) else inner_obs  # PointEnv adds an info dict
+        return self.env.unwrapped._get_obs(inner_obs)["observation"]
+
+    def root_velocity_directions(self, qpos) -> list[np.ndarray]:
+        """The qvel changes that move the root along its two D2 axes at unit speed: dofs 0 and 1, except for
+        quadruped, whose torso_velocity is the torso frame's x and y (its free joint's qvel is in world axes)."""
+        nv = self.model.nv
+        if self.task == "quadruped-run":
+            self.observe(qpos, np.zeros(nv))
+            axes = self.dm.physics.named.data.xmat["torso"].reshape(3, 3)
+            return [np.concatenate([axes[:, k], np.zeros(nv - 3)]) for k in (0, 1)]
+        return [np.eye(nv)[0], np.eye(nv)[1]]
+
+    def walk(self, n_steps):
+        """Random actions, stopping early where the episode ends (a fallen pendulum's velocities clip)."""
+        for _ in range(n_steps):
+            _, _, terminated, truncated, _ = self.env.step(self.env.action_space.sample())
+            if terminated or truncated:
+                return
+
+    def close(self):
+        self.env.close()
+
+
+@pytest.mark.parametrize("task", BASE_TASKS)
+def test_d2_drops_exactly_the_root_linear_velocities_and_no_kept_dim_restates_them(task):
+    """Set one root translational velocity at a time in the simulator and find it in the observation: D2
+    drops each dim that holds it, and no kept dim anywhere equals it or moves with it (contact forces aside)."""
+    sim = Simulator(task)
     try:
-        env.reset(seed=0)
-        model, data = env.model, env.data
-        dropped = ObservationMask.resolve("D2", layout).dropped
-        assert len(dropped) == 2
-        for dof, obs_index in enumerate(dropped):
-            joint = model.dof_jntid[dof]
-            assert model.jnt_type[joint] in (0, 2)  # free or slide: a translation of the root
-            assert model.jnt_bodyid[joint] == model.body_rootid[model.jnt_bodyid[joint]]
-            qvel = np.zeros(model.nv)
-            qvel[dof] = 0.5
-            env.set_state(data.qpos.copy(), qvel)
-            observation = env._get_obs()
-            assert observation[obs_index] == pytest.approx(0.5)
-            assert np.count_nonzero(np.isclose(observation[list(layout.velocity)], 0.5)) == 1
+        model = sim.model
+        dropped = ObservationMask.resolve("D2", sim.layout).dropped
+        kept = ObservationMask.resolve("D2", sim.layout).kept
+        names = sim.layout.dim_names()
+        if task not in NO_PLANAR_ROOT:  # the two dofs translate the root body (free or slide joints)
+            for dof in (0, 1):
+                joint = model.dof_jntid[dof]
+                assert model.jnt_type[joint] in (0, 2)
+                assert model.jnt_bodyid[joint] == model.body_rootid[model.jnt_bodyid[joint]]
+        qpos, _ = sim.state()
+        if task == "quadruped-run":
+            qpos[3:7] = (1, 0, 0, 0)  # upright: the torso frame is the world's
+        holders = set()
+        for direction in sim.root_velocity_directions(qpos):
+            speed = 0.6180
+            obs = sim.observe(qpos, speed * direction)
+            holding = {i for i in range(len(obs)) if np.isclose(obs[i], speed, rtol=0, atol=1e-9)}
+            assert holding and holding <= set(dropped), [names[i] for i in holding]
+            near = [names[i] for i in kept if np.isclose(abs(obs[i]), speed, rtol=1e-3, atol=1e-4)]
+            assert not near, f"kept dims restate the root velocity: {near}"
+            holders |= holding
+        assert holders == set(dropped)  # D2 drops nothing that does not hold one of the two
+
+        sim.walk(30)  # mid-episode, in contact: perturbing the root's velocity moves only what D2 drops
+        qpos, qvel = sim.state()
+        for k, direction in enumerate(sim.root_velocity_directions(qpos)):
+            before, after = sim.observe(qpos, qvel), sim.observe(qpos, qvel + 0.25 * direction)
+            moved = {names[i] for i in kept if not np.isclose(after[i], before[i], rtol=0, atol=1e-9)}
+            assert {name.split("[")[0] for name in moved} <= FORCE_GROUPS, sorted(moved)
+            first = sim.layout.velocity[k]
+            assert after[first] - before[first] == pytest.approx(0.25)
     finally:
-        env.close()
+        sim.close()
+
+
+DM_TASKS = [t for t, b in pomdp_envs.BASE_TASKS.items() if b.family == DM_CONTROL]
+#: dm_control keys that are neither positions nor velocities: kept by F and D2 only (the README's Masks section).
+SENSOR_KEYS = {"touch", "force_torque", "imu", "egocentric_state.act"}
+
+
+def _readme_task_table() -> dict[str, tuple[int, int, int]]:
+    """(dims, kept by P, kept by V) of each base task, as the README's table of ids states them."""
+    rows = {}
+    for line in (Path(__file__).resolve().parent.parent / "README.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 7 and cells[0] in pomdp_envs.BASE_TASKS:
+            rows[cells[0]] = (int(cells[3]), int(cells[4]), int(cells[5]))
+    return rows
+
+
+def _suite_groups(task) -> dict[str, tuple[int, ...]]:
+    """Each key's flat indices, derived from dm_control's own observation dict (in the suite's order, not
+    sorted) and Gymnasium's rule that a Dict space sorts its keys; quadruped's egocentric_state cut by the
+    model's hinge count and actuator state, in the order dm_control stacks them."""
+    sim = Simulator(task)
+    try:
+        physics = sim.dm.physics
+        sizes = {key: np.asarray(value).size for key, value in sim.dm.task.get_observation(physics).items()}
+        splits = {}
+        if task == "quadruped-run":
+            hinges = int((physics.model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE).sum())
+            splits["egocentric_state"] = {"hinge_qpos": hinges, "hinge_qvel": hinges, "act": int(physics.model.na)}
+    finally:
+        sim.close()
+    groups, start = {}, 0
+    for key in sorted(sizes):
+        parts = {f"{key}.{part}": n for part, n in splits[key].items()} if key in splits else {key: sizes[key]}
+        assert sum(parts.values()) == sizes[key]
+        for name, size in parts.items():
+            groups[name] = tuple(range(start, start + size))
+            start += size
+    return groups
+
+
+@pytest.mark.parametrize("task", DM_TASKS)
+def test_dm_control_layout_and_key_masks_match_the_suite_observation_dict(task, make):
+    groups = _suite_groups(task)
+    _, layout = pomdp_envs.make_base_env(task)
+    assert list(layout.group_names) == list(groups)  # key order
+    assert dict(layout.groups) == groups  # and sizes
+    env = make(pomdp_envs.env_id(task, "F"))
+    flat, _ = env.reset(seed=3)
+    dm = env.unwrapped._env
+    suite = {k: np.asarray(v, dtype=np.float64).ravel() for k, v in dm.task.get_observation(dm.physics).items()}
+    if task == "quadruped-run":  # the split holds what dm_control stacks: hinge angles, their velocities, act
+        named = dm.physics.named.data
+        hinge_names = [dm.physics.model.id2name(j, "joint") for j in
+                       np.flatnonzero(dm.physics.model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE)]
+        parts = {"hinge_qpos": named.qpos[hinge_names], "hinge_qvel": named.qvel[hinge_names],
+                 "act": dm.physics.data.act}
+        suite.update({f"egocentric_state.{k}": np.asarray(v, dtype=np.float64) for k, v in parts.items()})
+        np.testing.assert_allclose(np.concatenate(list(parts.values())), suite.pop("egocentric_state"), atol=1e-6)
+    np.testing.assert_allclose(flat, np.concatenate([suite[k] for k in groups]), rtol=1e-6, atol=1e-6)
+    for key in groups:  # keep:<key> gives the suite's value of that key; drop:<key> all the others, in order
+        kept, _ = make(pomdp_envs.env_id(task), mask=f"keep:{key}").reset(seed=3)
+        np.testing.assert_allclose(kept, suite[key], rtol=1e-6, atol=1e-6)
+        if len(groups) > 1:
+            dropped, _ = make(pomdp_envs.env_id(task), mask=f"drop:{key}").reset(seed=3)
+            others = np.concatenate([suite[k] for k in groups if k != key])
+            np.testing.assert_allclose(dropped, others, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("task", DM_TASKS)
+def test_dm_control_p_and_v_partition_the_kinematic_keys_with_the_readme_counts(task):
+    groups = _suite_groups(task)
+    kinematic = {i for key, idx in groups.items() if key not in SENSOR_KEYS for i in idx}
+    sim = Simulator(task)
+    try:
+        p = set(ObservationMask.resolve("P", sim.layout).kept)
+        v = set(ObservationMask.resolve("V", sim.layout).kept)
+        assert not p & v and p | v == kinematic
+        assert (sim.layout.size, len(p), len(v)) == _readme_task_table()[task]
+        sim.walk(5)  # and by what they hold: velocities move with qvel, positions do not
+        qpos, qvel = sim.state()
+        before = sim.observe(qpos, qvel)
+        after = sim.observe(qpos, qvel + np.random.default_rng(0).uniform(0.5, 1.0, sim.model.nv))
+        moved = {i for i in range(len(before)) if not np.isclose(before[i], after[i], rtol=0, atol=1e-9)}
+        assert v <= moved and not p & moved
+    finally:
+        sim.close()
 
 
 @pytest.mark.parametrize("task", [t for t, b in pomdp_envs.BASE_TASKS.items() if b.family == MUJOCO])

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -11,26 +12,36 @@ from conftest import ALL_IDS, BASE_TASKS
 from gymnasium.utils.env_checker import check_env
 
 import pomdp_envs
-from pomdp_envs.catalog import catalog
+from pomdp_envs.catalog import catalog, format_markdown
 from pomdp_envs.tasks import DM_CONTROL, MUJOCO, ROBOTICS
 
 
 def test_import_does_not_pull_in_torch_or_optional_simulators():
     heavy = ("torch", "dm_control", "gymnasium_robotics")
     code = f"import json, sys, pomdp_envs; print(json.dumps([m for m in {heavy} if m in sys.modules]))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
 
 
-def test_catalog_lists_at_least_60_ids_across_all_three_families():
+README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+
+
+def test_catalog_lists_the_documented_ids_across_all_three_families():
     rows = catalog()
-    assert len(rows) == len(ALL_IDS) >= 60
+    assert len(rows) == len(ALL_IDS) == len(pomdp_envs.BASE_TASKS) * (len(pomdp_envs.PRESETS) + 1)
+    assert f"{len(pomdp_envs.BASE_TASKS)} base tasks give {len(rows)} ids" in README  # 24 and 120
     assert {row.family for row in rows} == {MUJOCO, DM_CONTROL, ROBOTICS}
     assert all(row.kept is not None and 0 < row.kept <= row.total for row in rows)
 
 
+def test_the_readme_table_of_ids_is_the_catalog():
+    """Its dims, kept-by-P and kept-by-V counts and D2 drops are what the masks resolve to."""
+    assert format_markdown(catalog()) in README
+
+
 def test_cli_prints_every_id():
-    out = subprocess.run([sys.executable, "-m", "pomdp_envs"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-m", "pomdp_envs"], capture_output=True, text=True, check=True,
+                         timeout=300).stdout
     assert all(env_id in out for env_id in ALL_IDS)
 
 
