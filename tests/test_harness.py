@@ -86,3 +86,57 @@ def test_bad_arguments_are_clear_errors(kwargs, message):
 def test_an_object_without_predict_is_rejected():
     with pytest.raises(ValueError, match="has no predict"):
         evaluate(object(), ENV_ID, n_episodes=1)
+
+
+class LinearPolicy:
+    """Acts on the observation (a fixed linear map), so an episode is only reproduced if predict gets the
+    right observations after each reset; records every call."""
+
+    def __init__(self, obs_dim, act_dim):
+        self.weights = np.random.default_rng(1).normal(scale=0.1, size=(obs_dim, act_dim))
+        self.calls = []
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        self.calls.append((observation.copy(), episode_start.copy()))
+        return np.tanh(observation @ self.weights).astype(np.float32), state
+
+
+def _hand_rollout(policy, seed):
+    env = gym.make(ENV_ID)
+    obs, _ = env.reset(seed=seed)
+    first, total, n, done = obs, 0.0, 0, False
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(policy.predict(obs[None], episode_start=np.zeros(1))[0][0])
+        total, n, done = total + reward, n + 1, terminated or truncated
+    return first, total, n
+
+
+def test_envs_that_end_at_different_steps_are_reset_mid_evaluation_with_the_next_episode():
+    env = gym.make(ENV_ID)
+    policy = LinearPolicy(env.observation_space.shape[0], env.action_space.shape[0])
+    result = evaluate(policy, ENV_ID, n_episodes=5, seed=20, n_envs=2)
+    hand = [_hand_rollout(LinearPolicy(*policy.weights.shape), 20 + i) for i in range(5)]
+    assert result.lengths == [n for _, _, n in hand]
+    np.testing.assert_allclose(result.returns, [r for _, r, _ in hand])
+    assert len(set(result.lengths)) == 5  # every episode ends at its own step (69 to 76 here)
+
+    # Replay the calls: an env whose episode ended is reset with the next episode's seed and flagged as a
+    # start, while the other env goes on with its episode.
+    first_obs = [obs for obs, _, _ in hand]
+    observations, starts = zip(*policy.calls, strict=True)
+    assert starts[0].all()
+    np.testing.assert_array_equal(observations[0], np.stack(first_obs[:2]))
+    playing, steps, next_episode, resets = [0, 1], [0, 0], 2, 0
+    for obs, start in zip(observations[1:], starts[1:], strict=False):
+        for i in range(2):
+            steps[i] += 1
+            ended = playing[i] is not None and steps[i] == result.lengths[playing[i]]
+            assert start[i] == ended
+            if ended:
+                playing[i], steps[i] = (next_episode, 0) if next_episode < 5 else (None, 0)
+                if playing[i] is not None:
+                    np.testing.assert_array_equal(obs[i], first_obs[playing[i]])
+                    next_episode, resets = next_episode + 1, resets + 1
+        if playing == [None, None]:
+            break
+    assert resets == 3 and not start.all()
