@@ -112,17 +112,18 @@ def model_config(model) -> dict[str, Any]:
 
 
 class ProgressCallback(BaseCallback):
-    """Reports ``progress(done, total)`` every ``every`` steps, for FutureDD and SB3 models alike."""
+    """Reports ``progress(done, total)`` when training starts and every ``every`` steps, for FutureDD and SB3
+    models alike. ``done`` is the model's step count: a run resumed from its checkpoint starts there."""
 
     def __init__(self, progress: ProgressFn, total: int, every: int = 100):
         super().__init__()
         self.progress, self.total, self.every = progress, total, every
 
     def _on_training_start(self) -> None:
-        self._start = self.model.num_timesteps
+        self.progress(self.model.num_timesteps, self.total)
 
     def _on_step(self) -> bool:
-        done = self.model.num_timesteps - self._start
+        done = self.model.num_timesteps
         if done % self.every == 0 or done >= self.total:
             self.progress(done, self.total)
         return True

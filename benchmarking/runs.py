@@ -142,14 +142,20 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     return record
 
 
-def git_commit() -> str | None:
-    """HEAD of the checkout the code runs from, with ``-dirty`` when it has uncommitted changes."""
+def git_commit(root: str | Path = REPO_ROOT) -> str | None:
+    """HEAD of the git checkout the code runs from (``root``), with ``-dirty`` when it has uncommitted
+    changes; None (``null`` in a run's JSON) without git, or where the code is not the top of a checkout: an
+    installed wheel, an unpacked sdist, or such a copy inside another project's repository."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True,
+                              timeout=60).stdout.strip()
+
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != Path(root).resolve():
+            return None
+        head, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.CalledProcessError, subprocess.TimeoutExpired):
         return None
     return head + ("-dirty" if dirty else "")
 

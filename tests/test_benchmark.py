@@ -2,11 +2,16 @@
 plot, and the Ray backend on a local Ray."""
 
 import json
+import queue
+import shutil
+import subprocess
 
 import pytest
+from stable_baselines3.common.callbacks import BaseCallback
 
+from benchmarking import sweep
 from benchmarking.report import load_results, markdown_table
-from benchmarking.runs import ONLINE, RunSpec, finished
+from benchmarking.runs import ONLINE, REPO_ROOT, RunSpec, finished, git_commit, run_one
 from benchmarking.sweep import run_sweep
 
 
@@ -24,7 +29,7 @@ def test_sweep_writes_one_json_per_run_skips_them_on_rerun_and_renders(tiny_hopp
     record = json.loads(specs[0].result_path(tmp_path).read_text())
     assert record["spec"]["method"] == "bc" and record["dataset"]["id"] == "pomdp/hopper/medium-v0"
     assert len(record["scores"]["returns"]) == 2 and record["wall_time_s"]["total"] > 0
-    assert record["git_commit"] and record["machine"]["torch_threads"] == 1
+    assert record["git_commit"] == git_commit() and record["machine"]["torch_threads"] == 1  # None from an sdist
     assert record["config"]["class"] == "TD3BC" and record["config"]["alpha"] == 0.0
     mtime = specs[0].result_path(tmp_path).stat().st_mtime_ns
 
@@ -109,10 +114,84 @@ def test_table_bolds_the_best_mean_and_reports_mean_and_std_over_seeds():
     assert lines[2] == "| hopper-medium (D2) | **35.0 ± 5.0** | 15.0 ± 5.0 |"
 
 
-def test_ray_backend_runs_a_tiny_sweep_on_a_local_ray(tiny_hopper, tmp_path):
+def test_ray_backend_runs_a_tiny_sweep_on_a_local_ray_and_reports_a_failed_run(tiny_hopper, tmp_path):
     pytest.importorskip("ray")
     _, _, root = tiny_hopper
     specs = _specs(("bc",), seeds=(0, 1))
-    outcome = run_sweep(specs, tmp_path, root, backend="ray", workers=2, progress=False)
-    assert not outcome.failed, outcome.failed
-    assert all(finished(s, tmp_path) for s in specs)
+    missing = RunSpec("bc", "Hopper", "expert", "D2", 0, steps=3, eval_episodes=1, max_episode_steps=5)
+    outcome = run_sweep([*specs, missing], tmp_path, root, backend="ray", workers=2, progress=False)
+    assert sorted(outcome.completed) == sorted(s.run_id for s in specs)
+    assert list(outcome.failed) == [missing.run_id] and "pomdp/hopper/expert-v0" in outcome.failed[missing.run_id]
+    assert all(finished(s, tmp_path) for s in specs) and not finished(missing, tmp_path)
+
+
+class _Cut(Exception):
+    pass
+
+
+class _CutAt(BaseCallback):
+    """Stands for a kill in the middle of training, after the checkpoints before ``step`` were written."""
+
+    def __init__(self, step):
+        super().__init__()
+        self.step = step
+
+    def _on_step(self):
+        if self.model.num_timesteps == self.step:
+            raise _Cut
+        return True
+
+
+def test_a_sweep_cut_mid_training_resumes_the_run_from_its_checkpoint(tiny_hopper, tmp_path, monkeypatch):
+    from baselines.offline import OfflineAlgorithm
+
+    _, _, root = tiny_hopper
+    spec = RunSpec("td3bc", "Hopper", "medium", "D2", 0, steps=6, eval_episodes=2, max_episode_steps=20)
+    straight = run_one(spec, tmp_path / "straight", root)
+    learn = OfflineAlgorithm.learn
+
+    def checkpoint_every_2_and_cut_at_3(self, *args, **kwargs):
+        return learn(self, *args, **{**kwargs, "checkpoint_every": 2, "callback": _CutAt(3)})
+
+    monkeypatch.setattr(OfflineAlgorithm, "learn", checkpoint_every_2_and_cut_at_3)
+    with pytest.raises(_Cut):
+        run_one(spec, tmp_path / "cut", root)
+    monkeypatch.undo()
+    checkpoint = spec.checkpoint_path(tmp_path / "cut")
+    assert json.loads((checkpoint / "trainer.json").read_text())["step"] == 2
+
+    reports = []
+
+    def record(self, q):  # the sweep's display, drained into a list
+        while True:
+            try:
+                reports.append(q.get(block=False))
+            except queue.Empty:
+                return
+
+    monkeypatch.setattr(sweep._Display, "drain", record)
+    outcome = run_sweep([spec], tmp_path / "cut", root, workers=1, progress=False)
+    assert outcome.completed == [spec.run_id], outcome.failed
+    train = [done for run_id, phase, done, total in reports if phase == "train"]
+    assert train[0] == 2 and train[-1] == 6  # it started at its checkpoint's step, not at 0
+    resumed = json.loads(spec.result_path(tmp_path / "cut").read_text())
+    assert resumed["scores"]["returns"] == straight["scores"]["returns"]  # TD3+BC resumes bit-exactly
+    assert not checkpoint.exists()
+
+
+def test_git_commit_is_null_without_git_or_outside_a_checkout(tmp_path, monkeypatch):
+    if shutil.which("git") and (REPO_ROOT / ".git").exists():
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
+                              check=True, timeout=60).stdout.strip()
+        assert git_commit().removesuffix("-dirty") == head
+    else:  # an sdist or a wheel: no checkout to name
+        assert git_commit() is None
+    assert git_commit(tmp_path) is None  # not a repository
+    if shutil.which("git"):  # a copy of the code unpacked inside another project's repository
+        subprocess.run(["git", "init", "-q", str(tmp_path)], check=True, timeout=60)
+        subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q",
+                        "--allow-empty", "-m", "other project"], check=True, timeout=60)
+        (tmp_path / "futuredd-0.1.0").mkdir()
+        assert git_commit(tmp_path / "futuredd-0.1.0") is None
+    monkeypatch.setenv("PATH", str(tmp_path / "no-git-here"))
+    assert git_commit() is None
