@@ -205,6 +205,9 @@ _steps_done = None  # a worker's shared step counter (set by _init_worker)
 def _init_worker(counter) -> None:
     global _steps_done
     _steps_done = counter
+    import torch
+
+    torch.set_num_threads(1)  # see _collect_in_processes: a forked worker never starts a torch thread pool
 
 
 def _count(new: int) -> None:
@@ -218,7 +221,13 @@ def _collect_part(task, kind, steps, num_envs, seed, mode, max_episode_steps, pa
 
 def _collect_in_processes(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps,
                           workers) -> list[Episode]:
-    """One process per worker (forked where the OS allows: no re-import), episodes in part order."""
+    """One process per worker, episodes in part order.
+
+    Workers are forked where the OS allows, which saves each one re-importing torch, SB3 and MuJoCo (seconds).
+    Forking after torch is imported is safe here because a worker never uses torch's intra-op (OpenMP) thread
+    pool, the state that does not survive a fork: it runs at one torch thread from its initializer on, and its
+    only torch work is the actor's batched forward (also run at one thread by ``_collect``). Its MuJoCo envs are
+    made after the fork."""
     import multiprocessing as mp
     import time
     from concurrent.futures import ProcessPoolExecutor

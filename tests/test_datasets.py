@@ -32,7 +32,8 @@ from offline_data.rollout import RandomPolicy, collect_episodes, episode_seeds
 TASK = "Hopper"
 ENV_ID = source_env_id(TASK)
 MASKED_ID = pomdp_envs.env_id(TASK, "D2")
-HOSTED_ROOT = os.environ.get("MINARI_DATASETS_PATH", str(Path.home() / ".minari" / "datasets"))
+# Tests never read ~/.minari: the hosted-dataset test runs only on a root given explicitly.
+HOSTED_ROOT = os.environ.get("FUTUREDD_TEST_HOSTED_MINARI_ROOT", "")
 LIMIT = 80  # the time limit of the test datasets (a truncation, as Hopper's 1000)
 needs_checkpoint = pytest.mark.skipif(TASK not in shipped_manifest(), reason="no shipped Hopper checkpoint")
 
@@ -325,8 +326,8 @@ def test_load_masked_rejects_bad_input(root):
         load_masked("test/hopper/nan-v0", 3)
 
 
-@pytest.mark.skipif(not (Path(HOSTED_ROOT) / "mujoco/hopper/medium-v0/data").exists(),
-                    reason="hosted mujoco/hopper/medium-v0 not downloaded here")
+@pytest.mark.skipif(not HOSTED_ROOT or not (Path(HOSTED_ROOT) / "mujoco/hopper/medium-v0/data").exists(),
+                    reason="set FUTUREDD_TEST_HOSTED_MINARI_ROOT to a root holding mujoco/hopper/medium-v0")
 def test_hosted_hopper_medium_loads_masked(monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", HOSTED_ROOT)
     data = load_masked("mujoco/hopper/medium-v0", MASKED_ID)
