@@ -5,14 +5,21 @@
     env = gymnasium.make("pomdp_envs/Hopper-D2-v0")
     env = gymnasium.make("pomdp_envs/Hopper-v0", mask="drop:5,6", noise_std=0.1)
     mask = env.get_wrapper_attr("observation_mask")   # mask.apply(full_states)
+
+On a machine without a display, importing it sets ``MUJOCO_GL`` (egl, else
+osmesa) when unset, so that ``render_mode="rgb_array"`` works: see ``pomdp_envs.headless``.
 """
 
-from pomdp_envs.corruptions import ObservationCorruption
-from pomdp_envs.layouts import ObservationLayout
-from pomdp_envs.masks import PRESETS, ObservationMask
-from pomdp_envs.registry import env_id, register_envs, registered_ids
-from pomdp_envs.tasks import BASE_TASKS, make_base_env, make_pomdp_env
-from pomdp_envs.wrappers import CorruptObservation, MaskObservation
+from pomdp_envs.headless import choose_mujoco_gl
+
+choose_mujoco_gl()  # before anything loads MuJoCo's or dm_control's GL
+
+from pomdp_envs.corruptions import ObservationCorruption  # noqa: E402
+from pomdp_envs.layouts import ObservationLayout  # noqa: E402
+from pomdp_envs.masks import PRESETS, ObservationMask  # noqa: E402
+from pomdp_envs.registry import env_for_mask, env_id, register_envs, registered_ids  # noqa: E402
+from pomdp_envs.tasks import BASE_TASKS, make_base_env, make_pomdp_env  # noqa: E402
+from pomdp_envs.wrappers import CorruptObservation, MaskObservation  # noqa: E402
 
 __all__ = [
     "BASE_TASKS",
@@ -22,6 +29,7 @@ __all__ = [
     "ObservationCorruption",
     "ObservationLayout",
     "ObservationMask",
+    "env_for_mask",
     "env_id",
     "get_mask",
     "make_base_env",

@@ -1,14 +1,13 @@
 """``python -m pomdp_envs``: list every registered id with its mask and dims
 (``--markdown``: one line per base task, as in the README)."""
 
-import os
+import argparse
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless: keeps dm_control from probing for a display
-
-import sys  # noqa: E402
-
-from pomdp_envs.catalog import catalog, format_catalog, format_markdown  # noqa: E402
+from pomdp_envs.catalog import catalog, format_catalog, format_markdown
 
 if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m pomdp_envs", description=__doc__.replace("``", ""))
+    parser.add_argument("--markdown", action="store_true", help="one line per base task, as in the README")
+    args = parser.parse_args()
     rows = catalog()
-    print(format_markdown(rows) if "--markdown" in sys.argv[1:] else format_catalog(rows))
+    print(format_markdown(rows) if args.markdown else format_catalog(rows))

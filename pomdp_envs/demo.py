@@ -7,14 +7,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless: keeps dm_control from probing for a display
+import gymnasium as gym
+import numpy as np
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-
-import pomdp_envs  # noqa: E402
+import pomdp_envs
+from pomdp_envs.cli import HelpFormatter
 
 MAX_COLUMNS = 14
 
@@ -24,7 +22,7 @@ def _flat(observation, key):
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--env", default="pomdp_envs/Hopper-D2-v0", help="an id that python -m pomdp_envs lists")
     parser.add_argument("--mask", help="override the id's mask: a preset, keep:…, drop:… or random:K")
     parser.add_argument("--noise-std", type=float, default=0.0)

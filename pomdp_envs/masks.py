@@ -75,13 +75,16 @@ class ObservationMask:
     """Which dims of a full observation of ``size`` dims the agent sees.
 
     ``key`` is set for dict observations: only ``obs[key]`` is masked and the
-    other keys pass through unchanged.
+    other keys pass through unchanged. ``task`` is the base task whose layout
+    the mask was resolved against (``None`` for masks built without one, and in
+    checkpoints saved before it was recorded).
     """
 
     spec: str
     kept: tuple[int, ...]
     size: int
     key: str | None = None
+    task: str | None = None
 
     def __post_init__(self):
         if not self.kept:
@@ -92,8 +95,8 @@ class ObservationMask:
             )
 
     @classmethod
-    def resolve(cls, spec: str, layout: ObservationLayout, seed: int = 0) -> ObservationMask:
-        """Resolve a mask spec (see ``MASK_FORMS``) against a base task's layout."""
+    def resolve(cls, spec: str, layout: ObservationLayout, seed: int = 0, task: str | None = None) -> ObservationMask:
+        """Resolve a mask spec (see ``MASK_FORMS``) against a base task's layout (``task``: its name)."""
         if not isinstance(spec, str):
             raise ValueError(f"mask must be a string: one of {', '.join(MASK_FORMS)}; got {spec!r}")
         kind, sep, rest = spec.partition(":")
@@ -119,7 +122,7 @@ class ObservationMask:
             raise ValueError(
                 f"unknown mask {spec!r}; valid forms are {', '.join(MASK_FORMS)}; {_ITEMS_HELP}"
             )
-        return cls(spec=spec, kept=tuple(sorted(kept)), size=layout.size, key=layout.key)
+        return cls(spec=spec, kept=tuple(sorted(kept)), size=layout.size, key=layout.key, task=task)
 
     @property
     def dropped(self) -> tuple[int, ...]:
@@ -146,9 +149,28 @@ class ObservationMask:
             )
         return array[..., list(self.kept)]
 
+    def matches(self, other: ObservationMask) -> bool:
+        """Whether both masks give an agent the same observation: the same kept dims of the same full observation
+        (and of the same base task, where both record one). Specs may differ: ``D2`` is ``drop:5,6`` on Hopper."""
+        same_task = self.task is None or other.task is None or self.task == other.task
+        return same_task and (self.kept, self.size, self.key) == (other.kept, other.size, other.key)
+
+    def describe(self) -> str:
+        """E.g. ``'D2' of Hopper (keeps 0-4,7-10 of 11 dims)``, for error messages."""
+        spans: list[list[int]] = []
+        for i in self.kept:
+            if spans and spans[-1][1] == i - 1:
+                spans[-1][1] = i
+            else:
+                spans.append([i, i])
+        runs = [str(a) if a == b else f"{a}-{b}" for a, b in spans]
+        where = f" of {self.task}" if self.task else ""
+        under = f" under key {self.key!r}" if self.key else ""
+        return f"{self.spec!r}{where} (keeps {','.join(runs)} of {self.size} dims{under})"
+
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready form, for checkpoints and dataset metadata."""
-        return {"spec": self.spec, "kept": list(self.kept), "size": self.size, "key": self.key}
+        return {"spec": self.spec, "kept": list(self.kept), "size": self.size, "key": self.key, "task": self.task}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ObservationMask:
@@ -158,6 +180,7 @@ class ObservationMask:
                 kept=tuple(int(i) for i in data["kept"]),
                 size=int(data["size"]),
                 key=data.get("key"),
+                task=data.get("task"),  # absent from checkpoints saved before it was recorded
             )
         except (KeyError, TypeError) as err:
             raise ValueError(f"not a mask dict (need spec, kept, size, key): {data!r}") from err

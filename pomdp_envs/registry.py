@@ -42,3 +42,15 @@ def register_envs() -> None:
                 kwargs=kwargs,
                 max_episode_steps=task.max_episode_steps,
             )
+
+
+def env_for_mask(mask) -> tuple[str, dict]:
+    """The id, and ``gym.make`` kwargs, of the env whose observations ``mask`` (an ``ObservationMask`` that records
+    its base task) gives: the task's preset id for a preset, else its configurable id with the mask's kept dims.
+    Corruptions (noise, dropout, flicker) are not part of a mask."""
+    if mask.task is None:
+        raise ValueError(f"mask {mask.spec!r} records no base task (saved before tasks were recorded); "
+                         f"name the env instead")
+    if mask.spec in PRESETS:
+        return env_id(mask.task, mask.spec), {}
+    return env_id(mask.task), {"mask": "keep:" + ",".join(str(i) for i in mask.kept)}

@@ -24,6 +24,7 @@ from pomdp_envs.layouts import (
     point_maze_layout,
 )
 from pomdp_envs.masks import ObservationMask
+from pomdp_envs.notices import import_without_notice, quiet_asset_deprecations
 from pomdp_envs.wrappers import CorruptObservation, MaskObservation
 
 MUJOCO, DM_CONTROL, ROBOTICS = "mujoco", "dm_control", "robotics"
@@ -106,9 +107,7 @@ def _require(family: str):
             import dm_control.suite  # noqa: F401
             import shimmy  # noqa: F401
         elif family == ROBOTICS:
-            import gymnasium_robotics
-
-            gym.register_envs(gymnasium_robotics)
+            gym.register_envs(import_without_notice("gymnasium_robotics"))
     except ImportError as err:
         raise ImportError(
             f"{family} tasks need the '{EXTRAS[family]}' extra: pip install 'futuredd[{EXTRAS[family]}]'"
@@ -166,7 +165,8 @@ def make_base_env(name: str, render_mode: str | None = None) -> tuple[gym.Env, O
     """The fully observed env of a base task, without a time limit, and its layout."""
     task = base_task(name)
     _require(task.family)
-    return _BUILDERS[task.family](task, render_mode)
+    with quiet_asset_deprecations():
+        return _BUILDERS[task.family](task, render_mode)
 
 
 def make_pomdp_env(
@@ -187,7 +187,7 @@ def make_pomdp_env(
     corruption = ObservationCorruption(noise_std=noise_std, dropout_prob=dropout_prob, flicker_prob=flicker_prob)
     env, layout = make_base_env(task, render_mode)
     try:
-        observation_mask = ObservationMask.resolve(mask, layout, seed=mask_seed)
+        observation_mask = ObservationMask.resolve(mask, layout, seed=mask_seed, task=task)
     except ValueError:
         env.close()
         raise
