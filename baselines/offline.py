@@ -22,9 +22,10 @@ from baselines.persistence import (
     read_baseline,
     save_baseline,
     save_training_state,
+    saved_mask,
 )
 from futuredd_agent.agent import init_callback
-from futuredd_agent.checkpoint import read_json
+from futuredd_agent.checkpoint import check_same_mask, read_json
 from offline_data.fingerprint import fingerprint
 from offline_data.loading import MaskedDataset, load_masked
 from offline_data.safe_io import recover
@@ -68,11 +69,17 @@ class OfflineAlgorithm:
     """Builds an SB3 off-policy algorithm from spaces, trains it from a dataset,
     normalizes observations in ``predict``, and saves like the FutureDD agent.
 
-    ``num_timesteps`` counts gradient steps, as FutureDD's does.
+    ``num_timesteps`` counts gradient steps, as FutureDD's does. ``mask`` (a
+    ``pomdp_envs.ObservationMask``) is the observation the model acts on; None
+    takes the mask of the first dataset it learns from. It is saved with the model,
+    and data or an env masked otherwise is refused.
     """
 
     def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box, *, seed: int = 0,
-                 normalize_observations: bool = True, device: str = "cpu", **kwargs: Any):
+                 normalize_observations: bool = True, device: str = "cpu", mask=None, **kwargs: Any):
+        if mask is not None and len(mask.kept) != observation_space.shape[0]:
+            raise ValueError(f"mask keeps {len(mask.kept)} dims but observation_space has {observation_space.shape[0]}")
+        self.mask = mask
         self._constructor_kwargs = {"normalize_observations": normalize_observations, **kwargs}
         # buffer_size=1: the dataset's own buffer replaces the one SB3 would allocate.
         super().__init__("MlpPolicy", env=None, seed=seed, device=device, buffer_size=1,
@@ -101,11 +108,14 @@ class OfflineAlgorithm:
                              f"{checkpoint_every}")
         if resume and checkpoint_dir is None:
             raise ValueError("resume=True needs the checkpoint_dir to resume from")
-        data = dataset_arrays(dataset, mask)
+        data = dataset_arrays(dataset, mask if mask is not None else self.mask)
         dims = (data.observations.shape[1], data.actions.shape[1])
         if dims != (self.observation_space.shape[0], self.action_space.shape[0]):
             raise ValueError(f"dataset gives observations of {dims[0]} dims and actions of {dims[1]}; the model "
                              f"expects {self.observation_space.shape[0]} and {self.action_space.shape[0]}")
+        check_same_mask(self.mask, data.mask, "the model acts on observations masked", "the dataset")
+        if self.mask is None:
+            self.mask = data.mask
         done = 0
         if resume and (recover(checkpoint_dir) / TRAINER_JSON).exists():
             done = self._resume(Path(checkpoint_dir), data)
@@ -173,12 +183,15 @@ class OfflineAlgorithm:
 
     def save(self, path: str | Path) -> None:
         save_baseline(self, path, {"kwargs": self._saved_kwargs(), "obs_mean": self.obs_mean.tolist(),
-                                   "obs_std": self.obs_std.tolist()})
+                                   "obs_std": self.obs_std.tolist(),
+                                   "mask": None if self.mask is None else self.mask.to_dict()})
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None):
+        """With ``env``, check its spaces, and its mask where it exposes one, against the checkpoint's."""
         meta, observation_space, action_space = read_baseline(path, cls.__name__, env)
-        model = cls(observation_space, action_space, seed=meta["seed"], device=device, **meta["kwargs"])
+        model = cls(observation_space, action_space, seed=meta["seed"], device=device, mask=saved_mask(meta),
+                    **meta["kwargs"])
         load_weights(model, path)
         model.obs_mean, model.obs_std = np.asarray(meta["obs_mean"]), np.asarray(meta["obs_std"])
         model.num_timesteps = int(meta["num_timesteps"])

@@ -17,6 +17,7 @@ import torch
 from futuredd_agent.checkpoint import (
     box_from_dict,
     box_to_dict,
+    check_env_mask,
     load_state_strict,
     read_json,
     read_tensors,
@@ -69,7 +70,17 @@ def read_baseline(path: str | Path, expected_class: str | None = None,
     if env is not None and not same_box(observation_space, env.observation_space):
         raise ValueError(f"the env's observation space {env.observation_space} does not match the "
                          f"checkpoint's {observation_space}")
+    check_env_mask(saved_mask(meta), env, path)
     return meta, observation_space, action_space
+
+
+def saved_mask(meta: dict[str, Any]):
+    """The ``ObservationMask`` a baseline's JSON records (None for models saved without one)."""
+    if meta.get("mask") is None:
+        return None
+    from pomdp_envs import ObservationMask
+
+    return ObservationMask.from_dict(meta["mask"])
 
 
 def load_weights(model, path: str | Path) -> None:

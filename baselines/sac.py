@@ -22,6 +22,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from baselines.offline import OfflineAlgorithm
 from baselines.persistence import load_weights, read_baseline, save_baseline
+from futuredd_agent.checkpoint import check_env_mask, env_mask
 from offline_data.safe_io import recover
 
 
@@ -116,12 +117,17 @@ class OnlineSAC(SAC):
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None) -> OnlineSAC:
-        """With ``env`` (the plain masked env, unstacked), check its observation size."""
+        """With ``env`` (the plain masked env, unstacked), check its observation size, and its mask where it
+        exposes one against the mask of the env the model learned on."""
         meta, observation_space, action_space = read_baseline(path, cls.__name__)
         frame = observation_space.shape[0] // meta["frame_stack"]
         if env is not None and env.observation_space.shape != (frame,):
             raise ValueError(f"the env's observation space {env.observation_space} does not match the checkpoint's "
                              f"frames of {frame} dims")
+        if env is not None and env_mask(env) is not None:
+            from pomdp_envs import get_mask
+
+            check_env_mask(get_mask(meta["env_id"]), env, f"{path} ({meta['env_id']})")
         model = cls(meta["env_id"], meta["frame_stack"], seed=meta["seed"], device=device,
                     _spaces=(observation_space, action_space), **meta["kwargs"])
         load_weights(model, path)

@@ -37,7 +37,7 @@ def _td3bc(**kwargs):
     def build(observation_space, action_space, env_id, seed, mask, preset="cpu"):
         from baselines import TD3BC
 
-        return TD3BC(observation_space, action_space, seed=seed, **kwargs)
+        return TD3BC(observation_space, action_space, seed=seed, mask=mask, **kwargs)
 
     return build
 
@@ -45,7 +45,7 @@ def _td3bc(**kwargs):
 def _offline_sac(observation_space, action_space, env_id, seed, mask, preset="cpu"):
     from baselines import OfflineSAC
 
-    return OfflineSAC(observation_space, action_space, seed=seed)
+    return OfflineSAC(observation_space, action_space, seed=seed, mask=mask)
 
 
 def _online_sac(frame_stack: int):

@@ -112,8 +112,15 @@ class FutureDD:
     def masked_episodes(self, dataset, mask=None) -> Episodes:
         """``dataset`` (what ``learn`` accepts) as episodes of the observations this agent acts on: full-state
         data is masked with ``mask``, by default the agent's own; already masked data is taken as it is."""
+        from futuredd_agent.checkpoint import check_same_mask
+        from pomdp_envs import get_mask
+
         already_masked = isinstance(dataset, Episodes) or hasattr(dataset, "episode_starts")
-        episodes = episodes_from(dataset, None if already_masked else (mask if mask is not None else self.mask))
+        # A MaskedDataset records its mask (Episodes do not); full-state data gets ``mask`` or the agent's.
+        data_mask = getattr(dataset, "mask", None) if already_masked else (mask if mask is not None else self.mask)
+        check_same_mask(self.mask, get_mask(data_mask) if isinstance(data_mask, str) else data_mask,
+                        "the agent acts on observations masked", "the dataset")
+        episodes = episodes_from(dataset, None if already_masked else data_mask)
         if episodes.obs_dim != self.observation_space.shape[0] or episodes.action_dim != self.action_space.shape[0]:
             raise ValueError(f"dataset gives observations of {episodes.obs_dim} dims and actions of "
                              f"{episodes.action_dim}; the agent expects {self.observation_space.shape[0]} and "
@@ -317,6 +324,9 @@ class FutureDD:
                                         ("action", action_space, env.action_space)):
                 if not isinstance(actual, gym.spaces.Box) or not same_box(saved, actual):
                     raise ValueError(f"the env's {name} space {actual} does not match the checkpoint's {saved}")
+            from futuredd_agent.checkpoint import check_env_mask
+
+            check_env_mask(mask, env, path)  # same-size masks may keep other dims
         # The variant's overrides are already in the saved config; applying them again changes nothing.
         agent = cls(observation_space, action_space, config=config, variant=meta["variant"], seed=meta["seed"],
                     device=device, mask=mask)

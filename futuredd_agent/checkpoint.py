@@ -79,3 +79,28 @@ def load_state_strict(module: torch.nn.Module, tensors: dict[str, torch.Tensor],
             f"unexpected {unexpected[:5]}, wrong shapes {wrong[:5]}"
         )
     module.load_state_dict(state)
+
+
+def env_mask(env):
+    """The ``observation_mask`` an env exposes (every ``pomdp_envs`` env does, through its wrappers), or None."""
+    getter = getattr(env, "get_wrapper_attr", None)
+    if getter is None:
+        return None
+    try:
+        return getter("observation_mask")
+    except AttributeError:
+        return None
+
+
+def check_same_mask(expected, actual, expected_what: str, actual_what: str) -> None:
+    """``ValueError`` naming both masks when two known masks give different observations; either may be None
+    (unknown), and then only the shapes are checked, elsewhere."""
+    if expected is not None and actual is not None and not expected.matches(actual):
+        raise ValueError(f"{actual_what} is masked {actual.describe()}, but {expected_what} "
+                         f"{expected.describe()}")
+
+
+def check_env_mask(saved_mask, env, source) -> None:
+    """With an env that exposes its mask, it must match the mask the checkpoint at ``source`` was trained with."""
+    if env is not None:
+        check_same_mask(saved_mask, env_mask(env), f"{source} was trained on observations masked", "the env")
