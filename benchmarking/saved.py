@@ -1,0 +1,55 @@
+"""Saved models of any method, loaded by what their directory holds, and the env each was trained for.
+
+A FutureDD agent (``agent.json``) comes back through ``FutureDD.load``, a
+baseline (``baseline.json``) through its class's ``load``; neither unpickles.
+The env a model was trained for is read from its checkpoint: ``OnlineSAC``
+records its env id, the others their mask, which records its base task.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from baselines.persistence import BASELINE_JSON
+from futuredd_agent.checkpoint import AGENT_JSON, read_json
+
+
+def _meta(path: Path) -> tuple[str, dict[str, Any]]:
+    """``("futuredd" | "baseline", its JSON)``."""
+    for kind, name in (("futuredd", AGENT_JSON), ("baseline", BASELINE_JSON)):
+        if (path / name).is_file():
+            return kind, read_json(path / name)
+    raise FileNotFoundError(f"{path} is not a saved model: expected a directory with {AGENT_JSON} (FutureDD) or "
+                            f"{BASELINE_JSON} (a baseline)")
+
+
+def load_model(path: str | Path, env=None, device: str = "cpu"):
+    """The FutureDD agent or baseline saved at ``path``; with ``env``, its spaces and mask are checked."""
+    import baselines
+    from futuredd_agent import FutureDD
+
+    path = Path(path)
+    kind, meta = _meta(path)
+    if kind == "futuredd":
+        return FutureDD.load(path, device=device, env=env)
+    cls = getattr(baselines, str(meta.get("class")), None)
+    if cls is None:
+        raise ValueError(f"{path / BASELINE_JSON} holds a {meta.get('class')!r}; known: {', '.join(baselines.__all__)}")
+    return cls.load(path, device=device, env=env)
+
+
+def trained_env(path: str | Path) -> tuple[str, dict[str, Any]]:
+    """``(env id, gym.make kwargs)`` of the env the model at ``path`` was trained for."""
+    from pomdp_envs import ObservationMask, env_for_mask
+
+    path = Path(path)
+    _, meta = _meta(path)
+    if meta.get("env_id"):
+        return meta["env_id"], {}
+    if meta.get("mask") is None:
+        raise ValueError(f"{path} records neither an env id nor a mask: name the env")
+    try:
+        return env_for_mask(ObservationMask.from_dict(meta["mask"]))
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
