@@ -9,6 +9,7 @@ runs, so a run that was cut off resumes where its last checkpoint left it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import shutil
@@ -95,10 +96,12 @@ def finished(spec: RunSpec, results_dir: str | Path) -> bool:
 
 
 def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | None = None,
-            report: Reporter | None = None, torch_threads: int = 1, commit: str | None = None) -> dict[str, Any]:
+            report: Reporter | None = None, torch_threads: int = 1, commit: str | None = None,
+            model_dir: str | Path | None = None) -> dict[str, Any]:
     """Train and evaluate ``spec``, write its JSON, and return the record.
 
     ``commit``: the code's git commit, taken by the sweep when it starts (by default, HEAD now).
+    ``model_dir``: where to save the trained model (its class's ``load`` reads it back), recorded in the JSON.
     """
     import torch
 
@@ -119,6 +122,8 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     model = train_method(spec.method, spec.env_id, data, spec.steps, spec.seed, spec.preset,
                          progress=(lambda d, t: say("train", d, t)) if say else None, checkpoint_dir=checkpoint_dir)
     trained = time.perf_counter()
+    if model_dir is not None:
+        model.save(model_dir)
     # Evaluation seeds depend on the training seed only, so every method meets the same episodes.
     result = evaluate(model, spec.env_id, spec.eval_episodes, seed=1000 * (spec.seed + 1), ref_scores=data,
                       max_episode_steps=spec.max_episode_steps,
@@ -134,12 +139,26 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
         "scores": result.to_dict(),
         "wall_time_s": {"train": trained - start, "evaluate": end - trained, "total": end - start},
         "git_commit": commit or git_commit(),
+        **({"model_dir": str(model_dir)} if model_dir is not None else {}),
         "machine": machine(torch_threads),
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
     write_json(spec.result_path(results_dir), record)
     shutil.rmtree(checkpoint_dir, ignore_errors=True)
     return record
+
+
+def prune_checkpoint_dirs(results_dir: str | Path) -> None:
+    """Remove the empty folders under ``<results>/.checkpoints`` (and it, if it ends empty) that finished runs
+    leave; for the sweep to call once its runs are over, as a run's parent folder may be shared."""
+    root = Path(results_dir) / ".checkpoints"
+    if not root.is_dir():
+        return
+    for folder in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
+        with contextlib.suppress(OSError):  # not empty: a cut-off run's checkpoint, kept to resume
+            folder.rmdir()
+    with contextlib.suppress(OSError):
+        root.rmdir()
 
 
 def git_commit(root: str | Path = REPO_ROOT) -> str | None:

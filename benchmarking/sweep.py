@@ -18,7 +18,7 @@ from pathlib import Path
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from benchmarking.runs import RunSpec, finished, git_commit, run_one
+from benchmarking.runs import RunSpec, finished, git_commit, prune_checkpoint_dirs, run_one
 
 BACKENDS = ("local", "ray")
 
@@ -40,9 +40,10 @@ class _QueueReporter:
         self.q.put((run_id, phase, done, total))
 
 
-def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads: int, commit: str | None):
+def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads: int, commit: str | None,
+                model_dir: str | None = None):
     try:
-        run_one(spec, results_dir, datasets_root, _QueueReporter(q), torch_threads, commit)
+        run_one(spec, results_dir, datasets_root, _QueueReporter(q), torch_threads, commit, model_dir)
         return spec.run_id, None
     except Exception:  # noqa: BLE001 - a failed run must not end the sweep; it is reported
         return spec.run_id, traceback.format_exc()
@@ -50,8 +51,10 @@ def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads
 
 def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: str | Path | None = None, *,
               backend: str = "local", workers: int = 2, torch_threads: int = 1, ray_address: str | None = None,
-              progress: bool = True) -> SweepOutcome:
-    """Run every spec without a result in ``results_dir``; finished runs are skipped."""
+              progress: bool = True, model_dirs: dict[str, str | Path] | None = None) -> SweepOutcome:
+    """Run every spec without a result in ``results_dir``; finished runs are skipped.
+
+    ``model_dirs``: run id -> where that run saves its trained model (runs not listed save none)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
     if workers < 1 or torch_threads < 1:
@@ -69,8 +72,11 @@ def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: 
         if todo:
             runner = _run_on_ray if backend == "ray" else _run_locally
             # The commit is taken now: the checkout may move on while the sweep runs.
-            jobs = [(spec, results_dir, datasets_root, torch_threads, git_commit()) for spec in todo]
+            commit, model_dirs = git_commit(), model_dirs or {}
+            jobs = [(spec, results_dir, datasets_root, torch_threads, commit,
+                     str(model_dirs[spec.run_id]) if spec.run_id in model_dirs else None) for spec in todo]
             runner(jobs, workers, torch_threads, ray_address, display, outcome)
+    prune_checkpoint_dirs(results_dir)
     return outcome
 
 
@@ -78,8 +84,8 @@ def _run_locally(jobs, workers, torch_threads, ray_address, display, outcome):
     context = mp.get_context("spawn")  # fresh interpreters: no forked torch or MuJoCo state
     with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
         q = manager.Queue()
-        pending = {pool.submit(_run_safely, spec, out, root, q, threads, commit)
-                   for spec, out, root, threads, commit in jobs}
+        pending = {pool.submit(_run_safely, spec, out, root, q, threads, commit, model_dir)
+                   for spec, out, root, threads, commit, model_dir in jobs}
         while pending:
             done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
             display.drain(q)
@@ -102,7 +108,8 @@ def _run_on_ray(jobs, workers, torch_threads, ray_address, display, outcome):
     try:
         q = Queue()
         task = ray.remote(num_cpus=torch_threads)(_run_safely)
-        pending = [task.remote(spec, out, root, q, threads, commit) for spec, out, root, threads, commit in jobs]
+        pending = [task.remote(spec, out, root, q, threads, commit, model_dir)
+                   for spec, out, root, threads, commit, model_dir in jobs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
             display.drain(q)

@@ -15,7 +15,7 @@ import shutil
 import tempfile
 import warnings
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 import minari
@@ -102,8 +102,7 @@ def write_dataset(dataset_id: str, episodes: Sequence[Episode], env_id: str, *, 
     root.mkdir(parents=True, exist_ok=True)
     check_absent(dataset_id, root, force)
     clean_stale_partials(root)
-    (root / PARTIAL_DIR).mkdir(exist_ok=True)
-    tmp_root = Path(tempfile.mkdtemp(prefix=f"{os.getpid()}-", dir=root / PARTIAL_DIR))
+    tmp_root = _make_partial_root(root)
     try:
         with minari_root(tmp_root), warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*is set to None.*", category=UserWarning)
@@ -117,6 +116,18 @@ def write_dataset(dataset_id: str, episodes: Sequence[Episode], env_id: str, *, 
         return final
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
+        with suppress(OSError):  # left in place while another write uses it
+            (root / PARTIAL_DIR).rmdir()
+
+
+def _make_partial_root(root: Path) -> Path:
+    """A fresh ``<root>/.partial/<pid>-*``; a concurrent write may remove an empty ``.partial`` at any time."""
+    while True:
+        (root / PARTIAL_DIR).mkdir(exist_ok=True)
+        try:
+            return Path(tempfile.mkdtemp(prefix=f"{os.getpid()}-", dir=root / PARTIAL_DIR))
+        except FileNotFoundError:  # removed between the two calls: make it again
+            continue
 
 
 def _ensure_namespace(dataset_id: str, root: Path) -> None:

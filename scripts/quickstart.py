@@ -8,7 +8,9 @@
 2. trains FutureDD (cpu preset) and Decision Diffuser (cpu preset) on it with the
    D2 mask (the first two velocity dims removed), one process each;
 3. evaluates both on pomdp_envs/Hopper-D2-v0 with the shared harness;
-4. prints a table of D4RL-normalized scores and writes a bar chart.
+4. prints a table of D4RL-normalized scores, writes a bar chart, and prints
+   where the two trained agents are saved (<out>/agents/futuredd and
+   <out>/agents/dd: FutureDD.load reads them, scripts/enjoy.py plays them).
 
 It is a short demo run, far below the paper's training budget: its scores say
 that the pipeline works, not how the methods compare (see the README's benchmark).
@@ -26,6 +28,7 @@ from benchmarking.report import bar_chart, load_results, markdown_table
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.build import build_datasets, format_built
+from pomdp_envs.cli import HelpFormatter
 
 TASK, KIND, MASK = "Hopper", "medium-expert", "D2"
 METHODS = ("futuredd", "dd")
@@ -35,15 +38,15 @@ SIZES = {"full": (30_000, 16, 1500, 5, None), "smoke": (1_000, 2, 10, 1, 20)}
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--smoke", action="store_true", help="tiny sizes: checks that everything runs")
-    parser.add_argument("--out", default="runs/quickstart", help="where the dataset, results and plot go")
+    parser.add_argument("--out", default="runs/quickstart", help="where the dataset, results, agents and plot go")
     parser.add_argument("--workers", type=int, default=2, help="methods trained at once (one core each)")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     data_steps, num_envs, train_steps, episodes, limit = SIZES["smoke" if args.smoke else "full"]
     out = Path(args.out)
-    root, results = out / "minari", out / "results"
+    root, results, agents = out / "minari", out / "results", out / "agents"
     shutil.rmtree(results, ignore_errors=True)  # a demo starts afresh
     timings = {}
 
@@ -60,7 +63,9 @@ def main(argv=None) -> int:
           f"{episodes} episode(s) on pomdp_envs/{TASK}-{MASK}-v0")
     specs = [RunSpec(m, TASK, KIND, MASK, seed=0, steps=train_steps, eval_episodes=episodes, max_episode_steps=limit)
              for m in METHODS]
-    outcome = run_sweep(specs, results, root, workers=args.workers, progress=not args.no_progress)
+    model_dirs = {spec.run_id: agents / spec.method for spec in specs}
+    outcome = run_sweep(specs, results, root, workers=args.workers, progress=not args.no_progress,
+                        model_dirs=model_dirs)
     timings["train + evaluate"] = time.perf_counter() - start
     if outcome.failed:
         print("failed: " + ", ".join(outcome.failed), file=sys.stderr)
@@ -78,6 +83,8 @@ def main(argv=None) -> int:
         print(f"  {record['method_label']}: trained {wall['train']:.0f} s, evaluated {wall['evaluate']:.0f} s, "
               f"mean return {record['scores']['mean_return']:.1f}")
     print(f"\nplot: {plot}")
+    print("agents: " + ", ".join(str(path) for path in model_dirs.values())
+          + f" (FutureDD.load reads them; python scripts/enjoy.py {model_dirs[specs[0].run_id]} plays one)")
     print("phases: " + ", ".join(f"{name} {secs:.0f} s" for name, secs in timings.items())
           + f", total {sum(timings.values()):.0f} s")
     print(f"\nThis was a short demo run: {train_steps} gradient steps (the paper trains 1M), {built[0].steps} dataset "

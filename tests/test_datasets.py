@@ -260,7 +260,7 @@ def test_interrupted_write_leaves_no_dataset(root, monkeypatch):
         write_dataset(name, episodes, ENV_ID, ref_scores=reference_scores(TASK))
     with pytest.raises(FileNotFoundError):
         minari.load_dataset(name)
-    assert not list((root / PARTIAL_DIR).iterdir())
+    assert not (root / PARTIAL_DIR).exists()  # no empty folder left behind either
     monkeypatch.undo()
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
     write_dataset(name, episodes, ENV_ID, ref_scores=reference_scores(TASK))
@@ -292,7 +292,7 @@ def test_killed_write_leaves_no_dataset_and_rerun_works(root):
     episodes = collect_kind(TASK, "random", steps=30, num_envs=2, progress=False)
     write_dataset(name, episodes, ENV_ID, ref_scores=reference_scores(TASK))
     assert minari.load_dataset(name).total_steps == sum(ep.steps for ep in episodes)
-    assert not list((root / PARTIAL_DIR).iterdir())  # the dead run's leftovers are gone
+    assert not (root / PARTIAL_DIR).exists()  # the dead run's leftovers are gone, and the folder
 
 
 def test_minari_built_dataset_loads_through_load_masked(root):

@@ -1,20 +1,58 @@
-"""The README's first command, in its reduced --smoke mode."""
+"""The README's first command, in its reduced --smoke mode, and the README's user loop on the agents it saves."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parent.parent
 
 
-def test_quickstart_smoke_runs_end_to_end(tmp_path):
-    """From its own directory with a relative --out, as a user runs it (Minari mishandles relative roots)."""
+def readme_block(containing: str) -> str:
+    """The README's python block that contains ``containing``."""
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", (REPO / "README.md").read_text(), re.S) if containing in b]
+    assert len(blocks) == 1, f"expected one README python block with {containing!r}; found {len(blocks)}"
+    return blocks[0]
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """From its own directory with the default, relative --out, as a user runs it (Minari mishandles relative
+    roots)."""
+    cwd = tmp_path_factory.mktemp("quickstart")
     script = str(REPO / "scripts" / "quickstart.py")
-    done = subprocess.run([sys.executable, script, "--smoke", "--no-progress", "--out", "qs"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    done = subprocess.run([sys.executable, script, "--smoke", "--no-progress"], cwd=cwd, capture_output=True,
+                          text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    out = done.stdout
+    return cwd, done.stdout
+
+
+def test_quickstart_smoke_runs_end_to_end(smoke_run):
+    cwd, out = smoke_run
+    qs = cwd / "runs" / "quickstart"
     assert "| dataset | FutureDD | DD |" in out and "| hopper-medium-expert (D2) |" in out
+    assert "(n=1)" in out and "± 0.0" not in out  # one seed: no std to show
     assert "short demo run" in out and "phases: collect" in out
-    assert (tmp_path / "qs" / "scores.png").stat().st_size > 1000
-    assert len(list((tmp_path / "qs" / "results").rglob("*.json"))) == 2
+    assert "agents: runs/quickstart/agents/futuredd, runs/quickstart/agents/dd" in out
+    assert (qs / "scores.png").stat().st_size > 1000
+    assert len(list((qs / "results").rglob("*.json"))) == 2
+    for method in ("futuredd", "dd"):
+        assert {p.name for p in (qs / "agents" / method).iterdir()} == {"agent.json", "weights.safetensors"}
+    hidden = sorted(str(p.relative_to(qs)) for p in qs.rglob(".*"))
+    assert hidden == [], f"the quickstart left {hidden} behind"  # no .checkpoints/ or .partial/
+
+
+def test_the_readme_user_loop_runs_on_the_saved_agent(smoke_run, monkeypatch):
+    cwd, _ = smoke_run
+    monkeypatch.chdir(cwd)
+    namespace = {}
+    exec(readme_block('FutureDD.load("runs/quickstart/agents/futuredd"'), namespace)  # noqa: S102 - our README
+    assert namespace["done"] and namespace["agent"].num_timesteps == 10  # the smoke run's 10 gradient steps
+
+
+def test_the_readme_pomdp_envs_snippet_runs():
+    namespace = {}
+    exec(readme_block("mask.apply(full_states)"), namespace)  # noqa: S102 - our README
+    assert namespace["masked"].shape == (4, 9)
