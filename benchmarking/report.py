@@ -59,13 +59,15 @@ def markdown_table(records: list[dict]) -> str:
             if not scores:
                 out.append("–")
                 continue
-            text = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
+            # One seed has no spread to show: "± 0.0" would read as a measured std.
+            text = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}" if len(scores) > 1 else f"{scores[0]:.1f} (n=1)"
             out.append(f"**{text}**" if means[m] == best else text)
         lines.append(f"| {row} | " + " | ".join(out) + " |")
     counts = sorted({len(v) for v in cells.values()})
     seeds = "/".join(str(c) for c in counts) + (" seed" if counts == [1] else " seeds")
     lines.append("")
-    lines.append(f"Normalized score (D4RL, x100): mean ± std over {seeds} of each seed's mean over its "
+    single = " (n=1: a single seed, no std)" if 1 in counts else ""
+    lines.append(f"Normalized score (D4RL, x100): mean ± std over {seeds}{single} of each seed's mean over its "
                  f"evaluation episodes; the best of each row in bold.")
     return "\n".join(lines)
 

@@ -28,6 +28,7 @@ import torch
 from offline_data.collect import ActorPolicy, collect_kind, dataset_id, segments, source_env_id
 from offline_data.minari_write import minari_root, write_dataset
 from offline_data.references import reference_scores
+from pomdp_envs.cli import HelpFormatter
 
 
 def bench_minari(task: str, kind: str, steps: int, seed: int, root: Path) -> dict:
@@ -79,7 +80,7 @@ def bench_env_only(task: str, episodes: list) -> dict:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--task", default="Hopper")
     parser.add_argument("--kind", default="medium", choices=["medium", "expert"])
     parser.add_argument("--steps", type=int, default=20_000)

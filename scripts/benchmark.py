@@ -24,10 +24,11 @@ from benchmarking.report import bar_chart, load_results, markdown_table
 from benchmarking.runs import ONLINE, RunSpec
 from benchmarking.sweep import BACKENDS, run_sweep
 from offline_data.collect import KINDS
+from pomdp_envs.cli import HelpFormatter
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--methods", nargs="+", default=["futuredd", "dd", "futuredd_wor", "td3bc"],
                         choices=list(METHODS))
     parser.add_argument("--tasks", nargs="+", default=["Hopper"])

@@ -18,10 +18,11 @@ import torch
 from offline_data.build import build_datasets, check_ids_absent, format_built
 from offline_data.collect import KINDS
 from offline_data.minari_write import datasets_root
+from pomdp_envs.cli import HelpFormatter
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--tasks", "--task", nargs="+", default=["Hopper"], help="base tasks, e.g. Hopper Walker2d")
     parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     parser.add_argument("--steps", type=int, default=None,

@@ -27,6 +27,7 @@ from futuredd_agent.diagnostics import latent_diagnostics
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root
 from offline_data.safe_io import write_json
+from pomdp_envs.cli import HelpFormatter
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -44,7 +45,7 @@ def parse_overrides(pairs: list[str]) -> dict:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--dataset", required=True, help="a Minari id with full-state observations")
     parser.add_argument("--env", required=True, help="the masked pomdp_envs id the agent acts on")
     parser.add_argument("--root", default=None, help="Minari datasets root")

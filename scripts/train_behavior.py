@@ -36,6 +36,7 @@ from offline_data.behavior import (
 )
 from offline_data.checkpoints import SHIPPED_DIR, markdown_table, select_checkpoints, update_shipped_manifest
 from offline_data.safe_io import recover
+from pomdp_envs.cli import HelpFormatter
 
 
 def train(args) -> None:
@@ -101,9 +102,9 @@ def merge(args) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("train")
+    t = sub.add_parser("train", formatter_class=HelpFormatter)
     t.add_argument("--task", required=True, help="a pomdp_envs base task: Hopper, Walker2d, HalfCheetah, ...")
     t.add_argument("--total-steps", type=int, default=1_000_000)
     t.add_argument("--checkpoint-every", type=int, default=20_000)
@@ -113,14 +114,15 @@ def main(argv=None) -> None:
     t.add_argument("--tensorboard", action="store_true")
     t.add_argument("--no-progress", action="store_true")
     t.add_argument("--out", default="runs/behavior")
-    e = sub.add_parser("export")
+    e = sub.add_parser("export", formatter_class=HelpFormatter)
     e.add_argument("--task", required=True)
     e.add_argument("--out", default="runs/behavior")
-    m = sub.add_parser("merge", help="add a same-seed rerun's denser checkpoints to the run")
+    m = sub.add_parser("merge", formatter_class=HelpFormatter,
+                       help="add a same-seed rerun's denser checkpoints to the run")
     m.add_argument("--task", required=True)
     m.add_argument("--rerun", required=True, help="the rerun's --out")
     m.add_argument("--out", default="runs/behavior")
-    sub.add_parser("table", help="print the shipped checkpoints as a markdown table")
+    sub.add_parser("table", formatter_class=HelpFormatter, help="print the shipped checkpoints as a markdown table")
     args = parser.parse_args(argv)
     {"train": train, "export": export, "merge": merge, "table": lambda _: print(markdown_table())}[args.command](args)
 

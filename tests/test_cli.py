@@ -1,0 +1,37 @@
+"""Every script's --help shows the defaults (pomdp_envs.cli.HelpFormatter) and its description as written."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+#: (script, arguments before --help, an option and the default its help must show)
+SCRIPTS = [
+    ("scripts/quickstart.py", [], "--out", "runs/quickstart"),
+    ("scripts/enjoy.py", [], "--episodes", "1"),
+    ("scripts/benchmark.py", [], "--seeds", "[0, 1, 2]"),
+    ("scripts/collect_datasets.py", [], "--num-envs", "16"),
+    ("scripts/bench_collect.py", [], "--steps", "20000"),
+    ("scripts/diagnose_latent.py", [], "--windows", "512"),
+    ("scripts/train_behavior.py", ["train"], "--checkpoint-every", "20000"),
+    ("scripts/train_behavior.py", ["merge"], "--out", "runs/behavior"),
+    ("pomdp_envs/demo.py", [], "--seed", "0"),
+]
+
+
+def _main(path: str):
+    spec = importlib.util.spec_from_file_location(Path(path).stem + "_script", REPO / path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main
+
+
+@pytest.mark.parametrize("path, before, option, default", SCRIPTS, ids=lambda v: v if isinstance(v, str) else None)
+def test_help_shows_every_default(path, before, option, default, capsys):
+    with pytest.raises(SystemExit) as stop:
+        _main(path)([*before, "--help"])
+    assert stop.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert f"{option} " in out and f"(default: {default})" in out
+    assert "(default: None)" not in out and "(default: False)" not in out
