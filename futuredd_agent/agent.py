@@ -118,13 +118,13 @@ class FutureDD:
         already_masked = isinstance(dataset, Episodes) or hasattr(dataset, "episode_starts")
         # A MaskedDataset records its mask (Episodes do not); full-state data gets ``mask`` or the agent's.
         data_mask = getattr(dataset, "mask", None) if already_masked else (mask if mask is not None else self.mask)
-        check_same_mask(self.mask, get_mask(data_mask) if isinstance(data_mask, str) else data_mask,
-                        "the agent acts on observations masked", "the dataset")
         episodes = episodes_from(dataset, None if already_masked else data_mask)
         if episodes.obs_dim != self.observation_space.shape[0] or episodes.action_dim != self.action_space.shape[0]:
             raise ValueError(f"dataset gives observations of {episodes.obs_dim} dims and actions of "
                              f"{episodes.action_dim}; the agent expects {self.observation_space.shape[0]} and "
                              f"{self.action_space.shape[0]} (is the mask right?)")
+        check_same_mask(self.mask, get_mask(data_mask) if isinstance(data_mask, str) else data_mask,
+                        "the agent acts on observations masked", "the dataset")  # same size, other dims?
         return episodes
 
     def learn(self, dataset, total_steps: int, callback=None, progress_bar: bool = True, mask=None,
