@@ -20,7 +20,7 @@ from safetensors.torch import load_file, save_file
 
 WEIGHTS, AGENT_JSON = "weights.safetensors", "agent.json"
 TRAINER_WEIGHTS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the banded future encoder
 
 
 def box_to_dict(space: gym.spaces.Box) -> dict[str, Any]:

@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+SAMPLERS = ("ddpm", "ddim", "warm")
+
 
 @dataclass(frozen=True)
 class FutureDDConfig:
@@ -29,6 +31,18 @@ class FutureDDConfig:
     log_std_max: float = 2.0
     beta: float = 0.1  # weight of KL(q || N(0, I))
     detach_latent: bool = False  # stop L_diff and L_inv gradients at z
+    # Beyond the paper: each is off in the paper preset (README, "The latent study").
+    # "obs": only the observation channels of history rows are in-painted; their z channels are noised and denoised
+    # with the plan, so planning infers z from the observed history and never asks the prior for it.
+    latent_inpaint: str = "full"
+    # With latent_inpaint="full": the share of training windows whose in-painted history z (and so the inverse
+    # dynamics' z on those rows) is the prior's mean, as planning in-paints it, instead of an encoder sample.
+    prior_history_prob: float = 0.0
+    free_bits: float = 0.0  # nats per latent dim: KL(q || N(0, I)) below it is not penalized (against collapse)
+    prior_layers: int = 1  # hidden layers of the prior's MLP (the paper's: 1)
+    # Sample and select (PDT, Dichotomy of Control): N prior samples of z_t, the best by a return head g(o, z).
+    select_samples: int = 0
+    value_hidden: int = 128
     # Diffusion over s = (o, z), temporal U-Net with classifier-free return guidance.
     diffusion_steps: int = 20
     unet_dim: int = 32
@@ -41,8 +55,10 @@ class FutureDDConfig:
     temperature: float = 0.5  # alpha: scales the std of x_K and of every step's noise
     clip_denoised: bool = True  # clip predicted x_0: observations to the normalizer's [-1, 1], z to +-latent_clip
     latent_clip: float = 3.0  # z is KL-regularized towards N(0, I); unclipped, DDPM's last steps blow it up
-    sampler: str = "ddpm"  # or "ddim"
+    sampler: str = "ddpm"  # or "ddim", or "warm": the previous plan shifted, re-noised to step k, denoised in k
     ddim_steps: int = 10
+    warm_steps: int = 3  # k of sampler="warm"
+    warm_first: str = "ddim"  # how a warm sampler plans an episode's first step ("ddim" or "ddpm")
     # Returns: discounted return-to-go from each step, divided by returns_scale.
     discount: float = 0.99
     returns_scale: float = 400.0
@@ -76,10 +92,22 @@ class FutureDDConfig:
             problems.append("need latent_dim >= 0, future_offset >= 1, future_length >= 1")
         if self.prior_condition not in ("obs_return", "obs"):
             problems.append(f"prior_condition must be 'obs_return' or 'obs', not {self.prior_condition!r}")
-        if self.sampler not in ("ddpm", "ddim"):
-            problems.append(f"sampler must be 'ddpm' or 'ddim', not {self.sampler!r}")
-        if not 1 <= self.ddim_steps <= self.diffusion_steps:
-            problems.append(f"need 1 <= ddim_steps <= diffusion_steps ({self.diffusion_steps})")
+        if self.sampler not in SAMPLERS:
+            problems.append(f"sampler must be one of {SAMPLERS}, not {self.sampler!r}")
+        if self.warm_first not in ("ddpm", "ddim"):
+            problems.append(f"warm_first must be 'ddpm' or 'ddim', not {self.warm_first!r}")
+        for name in ("ddim_steps", "warm_steps"):
+            if not 1 <= getattr(self, name) <= self.diffusion_steps:
+                problems.append(f"need 1 <= {name} <= diffusion_steps ({self.diffusion_steps})")
+        if self.latent_inpaint not in ("full", "obs"):
+            problems.append(f"latent_inpaint must be 'full' or 'obs', not {self.latent_inpaint!r}")
+        if not 0.0 <= self.prior_history_prob <= 1.0:
+            problems.append(f"prior_history_prob must be in [0, 1], not {self.prior_history_prob}")
+        if self.free_bits < 0 or self.prior_layers < 1 or self.select_samples < 0:
+            problems.append("need free_bits >= 0, prior_layers >= 1 and select_samples >= 0")
+        if self.uses_latent and self.latent_inpaint == "obs" and (self.select_samples or self.prior_history_prob):
+            problems.append("select_samples and prior_history_prob act on in-painted z: they need "
+                            "latent_inpaint='full'")
         if not 0.0 <= self.condition_dropout < 1.0:
             problems.append(f"condition_dropout must be in [0, 1), not {self.condition_dropout}")
         if self.encoder_embed % self.encoder_heads:
@@ -92,6 +120,14 @@ class FutureDDConfig:
     @property
     def uses_latent(self) -> bool:
         return self.latent_dim > 0
+
+    @property
+    def inpaints_latent(self) -> bool:
+        """Whether history rows' z is in-painted (and so must come from the prior when planning)."""
+        return self.uses_latent and self.latent_inpaint == "full"
+
+    def sampling_steps_of(self, sampler: str) -> int:
+        return {"ddpm": self.diffusion_steps, "ddim": self.ddim_steps, "warm": self.warm_steps}[sampler]
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)

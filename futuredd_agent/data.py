@@ -146,14 +146,13 @@ class WindowSampler:
             "returns": self.rtg[index[:, cfg.history - 1]][:, None],
         }
         if cfg.uses_latent:
-            start = rows + cfg.future_offset  # (B, H)
-            future = start[..., None] + np.arange(cfg.future_length)  # (B, H, L)
-            n3 = n[..., None]
-            future_index = offset[..., None] + np.minimum(future, n3)
-            batch["future_obs"] = self.obs[future_index] * (future <= n3)[..., None]
-            batch["future_actions"] = self.actions[future_index] * (future < n3)[..., None]
-            batch["future_n_obs"] = np.clip(n - start + 1, 0, cfg.future_length)
-            batch["future_n_actions"] = np.clip(n - start, 0, cfg.future_length)
+            # One stream of future steps for the whole window: t0+u .. t0+H-1+u+L-1 (row t's future is a band of it).
+            steps = t0[:, None] + cfg.future_offset + np.arange(cfg.horizon + cfg.future_length - 1)
+            stream_index = offset + np.minimum(steps, n)
+            batch["stream_obs_valid"] = steps <= n
+            batch["stream_action_valid"] = steps < n
+            batch["stream_obs"] = self.obs[stream_index] * batch["stream_obs_valid"][..., None]
+            batch["stream_actions"] = self.actions[stream_index] * batch["stream_action_valid"][..., None]
         return {k: torch.as_tensor(np.ascontiguousarray(v)) for k, v in batch.items()}
 
 

@@ -40,12 +40,8 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
     model, cfg = agent.ema, agent.config
     batch = WindowSampler(episodes, cfg, agent.obs_normalizer, agent.action_normalizer).sample(
         n_windows, np.random.default_rng(seed))
-    b, h, _ = batch["obs"].shape
-    length = cfg.future_length
-    mu_q, log_std_q = model.encoder(batch["future_obs"].reshape(b * h, length, -1),
-                                    batch["future_actions"].reshape(b * h, length, -1),
-                                    batch["future_n_obs"].reshape(-1), batch["future_n_actions"].reshape(-1))
-    mu_q, log_std_q = mu_q.reshape(b, h, -1), log_std_q.reshape(b, h, -1)
+    b = batch["obs"].shape[0]
+    mu_q, log_std_q = model.encode(batch)
     mu_p, log_std_p = model.prior(batch["obs"], batch["row_returns"][..., None])
     valid = batch["row_valid"]
     pair_valid = batch["action_valid"][:, :-1] & valid[:, 1:]
@@ -57,8 +53,8 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
 
     shuffled = mu_q[torch.randperm(b, generator=torch.Generator().manual_seed(seed))]
     return {
-        "kl_standard": float(masked_mean(gaussian_kl(mu_q, log_std_q), valid)),
-        "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p), valid)),
+        "kl_standard": float(masked_mean(gaussian_kl(mu_q, log_std_q).sum(-1), valid)),
+        "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p).sum(-1), valid)),
         "encoder_mu_std": mu_q[valid].std(0).tolist(),
         "encoder_sigma": log_std_q[valid].exp().mean(0).tolist(),
         "prior_mu_std": mu_p[valid].std(0).tolist(),

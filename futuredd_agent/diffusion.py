@@ -30,6 +30,7 @@ def guided_epsilon(eps_conditional: torch.Tensor, eps_unconditional: torch.Tenso
 
 Inpaint = Callable[[torch.Tensor], torch.Tensor]
 Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+Draw = Callable[[tuple[int, ...]], torch.Tensor]  # standard normal noise of a shape, its first axis the envs
 
 
 class GaussianDiffusion(nn.Module):
@@ -67,39 +68,53 @@ class GaussianDiffusion(nn.Module):
         return (x_k - self._at(self.sqrt_one_minus_alphas_cumprod, k) * eps) / self._at(self.sqrt_alphas_cumprod, k)
 
     @torch.no_grad()
-    def sample(self, denoise: Denoiser, shape: tuple[int, ...], inpaint: Inpaint, clip: Inpaint,
-               temperature: float, generator: torch.Generator, sampler: str = "ddpm", ddim_steps: int | None = None,
-               device="cpu") -> torch.Tensor:
-        """x_K ~ N(0, temperature^2 I), denoised to x_0 with ``inpaint`` applied at every step.
+    def ddpm(self, denoise: Denoiser, x0_guess: torch.Tensor | None, steps: int, inpaint: Inpaint, clip: Inpaint,
+             temperature: float, draw: Draw, shape: tuple[int, ...] | None = None) -> torch.Tensor:
+        """DDPM's last ``steps`` steps (k = steps-1 .. 0), ``inpaint`` applied at every step.
 
-        ``temperature`` scales the std of x_K and of DDPM's per-step noise
-        (Decision Diffuser's 0.5). DDIM is deterministic given x_K (eta = 0).
+        From x_K ~ N(0, temperature^2 I) of ``shape`` when ``x0_guess`` is None
+        (then ``steps`` must be K); otherwise from ``x0_guess`` re-noised to step
+        ``steps - 1`` (a warm start). ``temperature`` scales the std of the start
+        and of every step's noise (Decision Diffuser's 0.5).
         """
-        x = temperature * torch.randn(shape, generator=generator, device=device)
-        if sampler == "ddpm":
-            for step in reversed(range(self.steps)):
-                x = inpaint(x)
-                k = torch.full((shape[0],), step, device=device, dtype=torch.long)
-                x0 = clip(self.predict_x0(x, k, denoise(x, k)))
-                mean = self._at(self.posterior_mean_x0, k) * x0 + self._at(self.posterior_mean_xk, k) * x
-                if step > 0:
-                    noise = torch.randn(shape, generator=generator, device=device)
-                    x = mean + temperature * torch.exp(0.5 * self._at(self.posterior_log_variance, k)) * noise
-                else:
-                    x = mean
-        elif sampler == "ddim":
-            schedule = np.linspace(self.steps - 1, 0, ddim_steps or self.steps).round().astype(int)
-            for i, step in enumerate(schedule):
-                x = inpaint(x)
-                k = torch.full((shape[0],), int(step), device=device, dtype=torch.long)
-                x0 = clip(self.predict_x0(x, k, denoise(x, k)))
-                if i == len(schedule) - 1:
-                    x = x0
-                    break
-                eps = (x - self._at(self.sqrt_alphas_cumprod, k) * x0) / self._at(self.sqrt_one_minus_alphas_cumprod, k)
-                k_prev = torch.full_like(k, int(schedule[i + 1]))
-                x = self._at(self.sqrt_alphas_cumprod, k_prev) * x0 + self._at(self.sqrt_one_minus_alphas_cumprod,
-                                                                              k_prev) * eps
+        if x0_guess is None:
+            if steps != self.steps:
+                raise ValueError(f"DDPM from pure noise runs all {self.steps} steps, not {steps}")
+            x = temperature * draw(shape)
         else:
-            raise ValueError(f"sampler must be 'ddpm' or 'ddim', not {sampler!r}")
+            if not 1 <= steps <= self.steps:
+                raise ValueError(f"a warm start needs 1 <= steps <= {self.steps}, not {steps}")
+            shape = tuple(x0_guess.shape)
+            k = torch.full((shape[0],), steps - 1, device=x0_guess.device, dtype=torch.long)
+            x = self.q_sample(x0_guess, k, temperature * draw(shape))
+        for step in reversed(range(steps)):
+            x = inpaint(x)
+            k = torch.full((shape[0],), step, device=x.device, dtype=torch.long)
+            x0 = clip(self.predict_x0(x, k, denoise(x, k)))
+            mean = self._at(self.posterior_mean_x0, k) * x0 + self._at(self.posterior_mean_xk, k) * x
+            if step > 0:
+                x = mean + temperature * torch.exp(0.5 * self._at(self.posterior_log_variance, k)) * draw(shape)
+            else:
+                x = mean
+        return inpaint(x)
+
+    @torch.no_grad()
+    def ddim(self, denoise: Denoiser, shape: tuple[int, ...], steps: int, inpaint: Inpaint, clip: Inpaint,
+             temperature: float, draw: Draw) -> torch.Tensor:
+        """DDIM (eta = 0) over ``steps`` of the K steps, evenly spaced: deterministic given x_K."""
+        if not 1 <= steps <= self.steps:
+            raise ValueError(f"DDIM needs 1 <= steps <= {self.steps}, not {steps}")
+        x = temperature * draw(shape)
+        schedule = np.linspace(self.steps - 1, 0, steps).round().astype(int)
+        for i, step in enumerate(schedule):
+            x = inpaint(x)
+            k = torch.full((shape[0],), int(step), device=x.device, dtype=torch.long)
+            x0 = clip(self.predict_x0(x, k, denoise(x, k)))
+            if i == len(schedule) - 1:
+                x = x0
+                break
+            eps = (x - self._at(self.sqrt_alphas_cumprod, k) * x0) / self._at(self.sqrt_one_minus_alphas_cumprod, k)
+            k_prev = torch.full_like(k, int(schedule[i + 1]))
+            x = (self._at(self.sqrt_alphas_cumprod, k_prev) * x0
+                 + self._at(self.sqrt_one_minus_alphas_cumprod, k_prev) * eps)
         return inpaint(x)

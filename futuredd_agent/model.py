@@ -6,9 +6,10 @@ import torch
 from torch import nn
 
 from futuredd_agent.config import FutureDDConfig
-from futuredd_agent.diffusion import GaussianDiffusion, guided_epsilon
-from futuredd_agent.nets import FutureEncoder, InverseDynamics, Prior, TemporalUnet
+from futuredd_agent.diffusion import Draw, GaussianDiffusion, guided_epsilon
+from futuredd_agent.nets import FutureEncoder, InverseDynamics, Prior, ReturnHead, TemporalUnet
 from futuredd_agent.nets.future import gaussian_kl
+from futuredd_agent.nets.unet import conv_backend_for
 
 
 def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -30,88 +31,123 @@ class FutureDDModel(nn.Module):
                                          config.encoder_embed, config.encoder_layers, config.encoder_heads,
                                          config.encoder_dropout, log_std_range)
             self.prior = Prior(obs_dim, config.latent_dim, config.prior_condition == "obs_return",
-                               config.prior_hidden, log_std_range)
+                               config.prior_hidden, log_std_range, config.prior_layers)
+            if config.select_samples:
+                self.return_head = ReturnHead(obs_dim, config.latent_dim, config.value_hidden)
         self.unet = TemporalUnet(self.state_dim, config.unet_dim, config.unet_mults)
         self.inverse = InverseDynamics(self.state_dim, action_dim, config.inverse_hidden)
         self.diffusion = GaussianDiffusion(config.diffusion_steps)
+        # Which channels of a known (history) row are in-painted: all, or the observation's only.
+        channels = torch.arange(self.state_dim) < (self.state_dim if config.inpaints_latent or not config.uses_latent
+                                                   else obs_dim)
+        self.register_buffer("inpainted_channels", channels, persistent=False)
+
+    def known(self, rows: torch.Tensor) -> torch.Tensor:
+        """(..., H) bool rows that are history -> (..., H, state_dim) bool entries that are in-painted."""
+        return rows[..., None] & self.inpainted_channels
+
+    def diffusion_targets(self, row_valid: torch.Tensor) -> torch.Tensor:
+        """(B, H) valid rows -> (B, H, state_dim) entries in the diffusion loss: valid and not in-painted."""
+        history_rows = torch.arange(row_valid.shape[1], device=row_valid.device) < self.config.history
+        return ~self.known(history_rows) & row_valid[..., None]
+
+    def encode(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """q(z_t | future) for every row of the batch's windows: (mu, log_std), each (B, H, latent_dim)."""
+        return self.encoder(batch["stream_obs"], batch["stream_actions"], batch["stream_obs_valid"],
+                            batch["stream_action_valid"])
 
     # ----------------------------------------------------------------- training
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         cfg = self.config
         obs, row_valid = batch["obs"], batch["row_valid"]
         b, h, _ = obs.shape
+        device = obs.device
+        history_rows = (torch.arange(h, device=device) < cfg.history).expand(b, h)
         logs: dict[str, torch.Tensor] = {}
+        extra_loss = obs.new_zeros(())
         if cfg.uses_latent:
-            length = cfg.future_length
-            mu_q, log_std_q = self.encoder(
-                batch["future_obs"].reshape(b * h, length, -1),
-                batch["future_actions"].reshape(b * h, length, -1),
-                batch["future_n_obs"].reshape(-1),
-                batch["future_n_actions"].reshape(-1),
-            )
-            mu_q, log_std_q = mu_q.reshape(b, h, -1), log_std_q.reshape(b, h, -1)
+            mu_q, log_std_q = self.encode(batch)
             z = mu_q + log_std_q.exp() * torch.randn_like(mu_q)
             mu_p, log_std_p = self.prior(obs, batch["row_returns"][..., None])
-            kl_standard = gaussian_kl(mu_q, log_std_q)
-            kl_prior = gaussian_kl(mu_q.detach(), log_std_q.detach(), mu_p, log_std_p)
-            logs["kl_standard"] = masked_mean(kl_standard, row_valid)
+            valid = row_valid[..., None].to(obs.dtype)
+            kl_per_dim = (gaussian_kl(mu_q, log_std_q) * valid).sum((0, 1)) / valid.sum().clamp_min(1.0)
+            logs["kl_standard"] = kl_per_dim.sum()
+            kl_penalized = kl_per_dim.clamp_min(cfg.free_bits).sum() if cfg.free_bits else logs["kl_standard"]
+            kl_prior = gaussian_kl(mu_q.detach(), log_std_q.detach(), mu_p, log_std_p).sum(-1)
             logs["kl_prior"] = masked_mean(kl_prior, row_valid)
-            future_loss = cfg.beta * logs["kl_standard"] + logs["kl_prior"]
-            states = torch.cat([obs, z.detach() if cfg.detach_latent else z], dim=-1)
+            future_loss = cfg.beta * kl_penalized + logs["kl_prior"]
+            z = z.detach() if cfg.detach_latent else z
+            if cfg.inpaints_latent and cfg.prior_history_prob:
+                # Planning in-paints the prior's mean on history rows: train some windows on what it will see.
+                swap = (torch.rand(b, device=device) < cfg.prior_history_prob)[:, None, None] & history_rows[..., None]
+                z = torch.where(swap, mu_p.detach(), z)
+            if cfg.select_samples:
+                predicted_return = self.return_head(obs, z.detach())
+                logs["return_head"] = masked_mean((predicted_return - batch["row_returns"]) ** 2, row_valid)
+                extra_loss = logs["return_head"]
+            states = torch.cat([obs, z], dim=-1)
         else:
             future_loss = obs.new_zeros(())
             states = obs
 
-        k = torch.randint(0, cfg.diffusion_steps, (b,))
+        k = torch.randint(0, cfg.diffusion_steps, (b,), device=device)
         noise = torch.randn_like(states)
-        x_k = self.diffusion.q_sample(states, k, noise)
-        x_k = torch.cat([states[:, : cfg.history], x_k[:, cfg.history:]], dim=1)  # in-paint the history
-        use_returns = (torch.rand(b) >= cfg.condition_dropout).float()
+        known = self.known(history_rows)
+        x_k = torch.where(known, states, self.diffusion.q_sample(states, k, noise))
+        x_k = x_k * row_valid[..., None]  # rows past the episode's end are zeros: padding moves no loss
+        use_returns = (torch.rand(b, device=device) >= cfg.condition_dropout).to(obs.dtype)
         eps = self.unet(x_k, k, batch["returns"], use_returns)
-        planned = row_valid.clone()
-        planned[:, : cfg.history] = False
-        diffusion_loss = masked_mean((eps - noise) ** 2, planned[..., None])
+        diffusion_loss = masked_mean((eps - noise) ** 2, self.diffusion_targets(row_valid))
 
         predicted = self.inverse(states[:, :-1], states[:, 1:])
         pair_valid = batch["action_valid"][:, :-1] & row_valid[:, 1:]
         inverse_loss = masked_mean((predicted - batch["actions"][:, :-1]) ** 2, pair_valid[..., None])
 
-        total = future_loss + cfg.lambda_diff * diffusion_loss + cfg.lambda_inv * inverse_loss
+        total = future_loss + cfg.lambda_diff * diffusion_loss + cfg.lambda_inv * inverse_loss + extra_loss
         logs.update(future=future_loss, diffusion=diffusion_loss, inverse=inverse_loss, total=total)
         return total, {name: float(value.detach()) for name, value in logs.items()}
 
     # ---------------------------------------------------------------- inference
-    def latent(self, obs: torch.Tensor, target_return: float, generator: torch.Generator | None) -> torch.Tensor:
-        """z_t from the prior: its mean, or a sample when ``generator`` is given."""
-        if not self.config.uses_latent:
-            return obs.new_zeros(obs.shape[0], 0)
+    def latent(self, obs: torch.Tensor, target_return: float, draw: Draw, sample: bool = False) -> torch.Tensor:
+        """z_t for the current row: the prior's mean, or a sample with ``sample``; with ``select_samples``,
+        the best of N samples by the return head. Zeros where z is not in-painted (latent_inpaint="obs")."""
+        cfg = self.config
+        if not cfg.inpaints_latent:
+            return obs.new_zeros(obs.shape[0], cfg.latent_dim)
         returns = obs.new_full((obs.shape[0], 1), target_return)
         mu, log_std = self.prior(obs, returns)
-        if generator is None:
+        if cfg.select_samples:
+            n, count = obs.shape[0], cfg.select_samples
+            samples = mu[:, None] + log_std.exp()[:, None] * draw((n, count, cfg.latent_dim))
+            scores = self.return_head(obs[:, None].expand(-1, count, -1), samples)
+            return samples[torch.arange(n, device=obs.device), scores.argmax(1)]
+        if not sample:
             return mu
-        return mu + log_std.exp() * torch.randn(mu.shape, generator=generator)
+        return mu + log_std.exp() * draw(tuple(mu.shape))
 
     @torch.no_grad()
-    def plan_actions(self, history: torch.Tensor, lengths: torch.Tensor, target_return: float,
-                     guidance_weight: float, generator: torch.Generator, sampler: str, ddim_steps: int
-                     ) -> torch.Tensor:
-        """Algorithm 1, lines 9-16, for a batch of envs.
+    def plan(self, history: torch.Tensor, lengths: torch.Tensor, target_return: float, guidance_weight: float,
+             draw: Draw, sampler: str, steps: int, previous: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Algorithm 1, lines 9-16, for a batch of envs: (actions (n, act_dim), the denoised plans x_0).
 
         ``history`` (n, history, state_dim) holds each env's past s rows, its
         first ``lengths[i]`` valid. They are in-painted at rows 0..len-1, so the
         current step is row len-1, and the action is f(x_0[len-1], x_0[len]).
+        ``sampler="warm"`` starts from ``previous``, each env's last plan
+        shifted by one row, re-noised to step ``steps`` and denoised in ``steps``.
         """
         cfg = self.config
-        n = history.shape[0]
+        n, device = history.shape[0], history.device
         shape = (n, cfg.horizon, self.state_dim)
-        known = torch.zeros(shape)
-        known[:, : cfg.history] = history
-        known_rows = (torch.arange(cfg.horizon)[None] < lengths[:, None])[..., None]
-        returns = torch.full((2 * n, 1), float(target_return))
-        use_returns = torch.cat([torch.ones(n), torch.zeros(n)])
+        known_values = history.new_zeros(shape)
+        known_values[:, : cfg.history] = history
+        known = self.known(torch.arange(cfg.horizon, device=device)[None] < lengths[:, None])
+        returns = history.new_full((2 * n, 1), float(target_return))
+        use_returns = torch.cat([history.new_ones(n), history.new_zeros(n)])
 
         def inpaint(x):
-            return torch.where(known_rows, known, x)
+            return torch.where(known, known_values, x)
 
         def clip(x0):
             if not cfg.clip_denoised:
@@ -123,6 +159,22 @@ class FutureDDModel(nn.Module):
             eps = self.unet(torch.cat([x, x]), torch.cat([k, k]), returns, use_returns)
             return guided_epsilon(eps[:n], eps[n:], guidance_weight)
 
-        x0 = self.diffusion.sample(denoise, shape, inpaint, clip, cfg.temperature, generator, sampler, ddim_steps)
-        rows = torch.arange(n)
-        return self.inverse(x0[rows, lengths - 1], x0[rows, lengths])
+        with conv_backend_for(2 * n * cfg.horizon, device):
+            x0 = self._sample(denoise, shape, inpaint, clip, draw, sampler, steps, previous)
+        rows = torch.arange(n, device=device)
+        return self.inverse(x0[rows, lengths - 1], x0[rows, lengths]), x0
+
+    def _sample(self, denoise, shape, inpaint, clip, draw, sampler, steps, previous):
+        cfg, diffusion = self.config, self.diffusion
+        if sampler == "warm":
+            if previous is None:
+                raise ValueError("sampler='warm' needs the previous plans")
+            shifted = torch.cat([previous[:, 1:], previous[:, -1:]], dim=1)
+            x0 = diffusion.ddpm(denoise, shifted, steps, inpaint, clip, cfg.temperature, draw)
+        elif sampler == "ddpm":
+            x0 = diffusion.ddpm(denoise, None, steps, inpaint, clip, cfg.temperature, draw, shape)
+        elif sampler == "ddim":
+            x0 = diffusion.ddim(denoise, shape, steps, inpaint, clip, cfg.temperature, draw)
+        else:
+            raise ValueError(f"sampler must be 'ddpm', 'ddim' or 'warm', not {sampler!r}")
+        return x0

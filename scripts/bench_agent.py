@@ -1,12 +1,20 @@
-"""FutureDD's speed on this machine: training steps/s and decision latency.
+"""FutureDD's speed on this machine, as ratios measured in one run.
 
     python scripts/bench_agent.py                      # both presets
     python scripts/bench_agent.py --presets cpu --out runs/bench/agent.json
 
+- **Training:** steps/s of FutureDD and of Decision Diffuser (the same model with
+  d_z = 0), timed in alternating rounds so that both meet the same machine load,
+  and their ratio; the future encoder's forward and backward, banded (one pass
+  per window) against the per-row reference (one sequence per row).
+- **Planning:** env-actions/s of ``predict`` for 1 and 10 envs with DDPM over all
+  K steps, DDIM over 10 and 5, and warm starts over 5, 3 and 2 steps (timed on
+  steady-state calls, after the episode's first, full plan).
+- **Memory:** the process's peak resident memory after each preset's training.
+
 Training uses random Hopper-shaped episodes (9-dim D2 observations, 3-dim
-actions): speed does not depend on what the data says. Latency is the wall
-time of one ``predict`` call (all denoising steps, both guidance passes),
-for 1 and for 10 envs at once, with DDPM over all K steps and DDIM over fewer.
+actions): speed does not depend on what the data says. Writes every figure to
+``--out`` as JSON.
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import resource
 import time
 from pathlib import Path
 
@@ -22,6 +31,9 @@ import numpy as np
 import torch
 
 from futuredd_agent import FutureDD, make_config
+from futuredd_agent.data import WindowSampler
+
+SAMPLERS = (("ddpm", None), ("ddim", 10), ("ddim", 5), ("warm", 5), ("warm", 3), ("warm", 2))
 
 
 def random_episodes(n_episodes: int, length: int, obs_dim: int, act_dim: int, seed: int = 0) -> list[dict]:
@@ -37,66 +49,113 @@ def _timed(fn, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-def bench(preset: str, variant: str, train_steps: int, latency_repeats: int, batch_size: int | None = None,
-          obs_dim=9, act_dim=3) -> list[dict]:
+def _agents(preset: str, batch_size: int | None, obs_dim: int = 9, act_dim: int = 3):
     observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64)
     action_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
     overrides = {} if batch_size is None else {"batch_size": batch_size}
-    agent = FutureDD(observation_space, action_space, config=preset, variant=variant, seed=0, **overrides)
-    episodes = random_episodes(8, 3 * agent.config.horizon, obs_dim, act_dim)
-    agent.learn(episodes, total_steps=1, progress_bar=False)  # warm-up and normalizer
-    start = time.perf_counter()
-    agent.learn(episodes, total_steps=1 + train_steps, progress_bar=False)
-    steps_per_s = train_steps / (time.perf_counter() - start)
+    agents = {variant: FutureDD(observation_space, action_space, config=preset, variant=variant, seed=0, **overrides)
+              for variant in ("futuredd", "dd")}
+    episodes = random_episodes(8, 3 * agents["dd"].config.horizon, obs_dim, act_dim)
+    for agent in agents.values():
+        agent.learn(episodes, total_steps=1, progress_bar=False)  # warm-up and normalizer
+    return agents, episodes
+
+
+def bench_training(agents, episodes, steps_per_round: int, rounds: int) -> dict:
+    seconds = dict.fromkeys(agents, 0.0)
+    for _ in range(rounds):
+        for variant, agent in agents.items():
+            start = time.perf_counter()
+            agent.learn(episodes, total_steps=agent.num_timesteps + steps_per_round, progress_bar=False)
+            seconds[variant] += time.perf_counter() - start
+    rates = {variant: steps_per_round * rounds / s for variant, s in seconds.items()}
+    return {"futuredd_steps_per_s": rates["futuredd"], "dd_steps_per_s": rates["dd"],
+            "futuredd_over_dd": rates["futuredd"] / rates["dd"]}
+
+
+def bench_encoder(agent: FutureDD, episodes, repeats: int) -> dict:
+    sampler = WindowSampler(agent.masked_episodes(episodes), agent.config, agent.obs_normalizer,
+                            agent.action_normalizer)
+    batch = sampler.sample(agent.config.batch_size, np.random.default_rng(0))
+    encoder = agent.model.encoder
+    inputs = (batch["stream_obs"], batch["stream_actions"], batch["stream_obs_valid"], batch["stream_action_valid"])
+
+    def step(forward):
+        mu, log_std = forward(*inputs)
+        (mu.sum() + log_std.sum()).backward()
+
+    times = {}
+    for name, forward in (("banded", encoder.forward), ("per_row", encoder.forward_per_row)):
+        step(forward)
+        times[name] = _timed(lambda f=forward: step(f), repeats)
+    return {"encoder_banded_ms": 1000 * times["banded"], "encoder_per_row_ms": 1000 * times["per_row"],
+            "encoder_per_row_over_banded": times["per_row"] / times["banded"]}
+
+
+def bench_planning(agent: FutureDD, repeats: int, obs_dim: int = 9) -> list[dict]:
     rows = []
     cfg = agent.config
     agent.predict(np.zeros((10, obs_dim)), sampler="ddim", sampling_steps=2)  # warm-up
-    for sampler, steps in (("ddpm", cfg.diffusion_steps), ("ddim", cfg.ddim_steps)):
+    for sampler, steps in SAMPLERS:
+        steps = steps or cfg.diffusion_steps
         for n_envs in (1, 10):
-            obs = np.zeros((n_envs, obs_dim))
-            seconds = _timed(lambda o=obs, s=sampler, k=steps: agent.predict(o, sampler=s, sampling_steps=k),
-                             latency_repeats)
-            rows.append({"preset": preset, "variant": variant, "train_steps_per_s": steps_per_s,
-                         "batch_size": cfg.batch_size, "horizon": cfg.horizon, "sampler": sampler,
-                         "denoising_steps": steps, "n_envs": n_envs, "ms_per_predict": 1000 * seconds,
-                         "ms_per_env_action": 1000 * seconds / n_envs})
+            obs = np.random.default_rng(0).normal(size=(n_envs, obs_dim))
+            _, state = agent.predict(obs, sampler=sampler, sampling_steps=steps)  # the episode's first, full plan
+            seconds = _timed(lambda o=obs, s=sampler, k=steps, st=state: agent.predict(
+                o, state=st, sampler=s, sampling_steps=k), repeats)
+            rows.append({"sampler": sampler, "denoising_steps": steps, "n_envs": n_envs,
+                         "ms_per_predict": 1000 * seconds, "env_actions_per_s": n_envs / seconds})
     return rows
 
 
+def run_preset(preset: str, batch_size: int | None, train_steps: int, rounds: int, latency_repeats: int) -> dict:
+    agents, episodes = _agents(preset, batch_size)
+    result = {"preset": preset, "batch_size": agents["dd"].config.batch_size, "horizon": agents["dd"].config.horizon}
+    result.update(bench_training(agents, episodes, train_steps, rounds))
+    result["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    result.update(bench_encoder(agents["futuredd"], episodes, max(2, latency_repeats)))
+    result["planning"] = {variant: bench_planning(agent, latency_repeats) for variant, agent in agents.items()}
+    return result
+
+
+def _print(result: dict) -> None:
+    print(f"\n{result['preset']} preset (batch {result['batch_size']}, H={result['horizon']}): training "
+          f"FutureDD {result['futuredd_steps_per_s']:.2f} steps/s, DD {result['dd_steps_per_s']:.2f}, "
+          f"ratio {result['futuredd_over_dd']:.2f}; encoder banded {result['encoder_banded_ms']:.1f} ms, per-row "
+          f"{result['encoder_per_row_ms']:.1f} ms ({result['encoder_per_row_over_banded']:.1f}x); peak memory "
+          f"{result['peak_rss_gib']:.1f} GiB")
+    for variant, rows in result["planning"].items():
+        ddpm = {r["n_envs"]: r["env_actions_per_s"] for r in rows if r["sampler"] == "ddpm"}
+        print(f"{variant:9} {'sampler':8} {'steps':>5} {'envs':>4} {'ms/predict':>11} {'actions/s':>10} "
+              f"{'vs DDPM':>8}")
+        for r in rows:
+            print(f"{'':9} {r['sampler']:8} {r['denoising_steps']:5d} {r['n_envs']:4d} {r['ms_per_predict']:11.1f} "
+                  f"{r['env_actions_per_s']:10.1f} {r['env_actions_per_s'] / ddpm[r['n_envs']]:7.1f}x")
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
-    parser.add_argument("--variants", nargs="+", default=["futuredd", "dd"])
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
-    parser.add_argument("--paper-batch", type=int, default=4,
-                        help="training batch for the paper preset: its batch of 32 (H=100 rows, each with a "
-                             "512-wide encoder pass) ran out of this machine's 24 GiB")
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=type("Formatter", (argparse.RawDescriptionHelpFormatter,
+                                                                        argparse.ArgumentDefaultsHelpFormatter), {}))
+    parser.add_argument("--presets", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"])
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--paper-batch", type=int, default=None,
+                        help="training batch for the paper preset (default: its own, 32)")
     parser.add_argument("--out", default="runs/bench/agent.json")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    rows = []
+    results = []
     for preset in args.presets:
-        for variant in args.variants:
-            cheap = preset == "cpu"
-            rows += bench(preset, variant, train_steps=30 if cheap else 3, latency_repeats=3 if cheap else 1,
-                          batch_size=None if cheap else args.paper_batch)
-            _print(rows[-4:])
+        cheap = preset == "cpu"
+        results.append(run_preset(preset, None if cheap else args.paper_batch, train_steps=10 if cheap else 1,
+                                  rounds=3 if cheap else 2, latency_repeats=5 if cheap else 1))
+        _print(results[-1])
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"machine": platform.processor() or platform.machine(), "threads": args.threads,
             "torch": torch.__version__, "configs": {p: make_config(p).to_dict() for p in args.presets}}
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
     print(f"\nwrote {out}")
-
-
-def _print(rows: list[dict]) -> None:
-    r0 = rows[0]
-    print(f"\n{r0['preset']}/{r0['variant']}: {r0['train_steps_per_s']:.2f} training steps/s "
-          f"(batch {r0['batch_size']}, H={r0['horizon']})")
-    print(f"{'sampler':8} {'steps':>5} {'envs':>4} {'ms/predict':>11} {'ms/env-action':>14}")
-    for r in rows:
-        print(f"{r['sampler']:8} {r['denoising_steps']:5d} {r['n_envs']:4d} {r['ms_per_predict']:11.1f} "
-              f"{r['ms_per_env_action']:14.1f}")
 
 
 if __name__ == "__main__":

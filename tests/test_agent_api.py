@@ -86,13 +86,13 @@ def test_predict_carries_history_and_resets_it_on_episode_start(trained):
 def test_per_call_overrides_reach_the_planner(trained, monkeypatch):
     obs = gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=0)[0]
     calls = []
-    plan = trained.ema.plan_actions
+    plan = trained.ema.plan
 
-    def spy(history, lengths, target, weight, generator, sampler, steps):
+    def spy(history, lengths, target, weight, draw, sampler, steps, previous=None):
         calls.append((target, weight, sampler, steps))
-        return plan(history, lengths, target, weight, generator, sampler, steps)
+        return plan(history, lengths, target, weight, draw, sampler, steps, previous)
 
-    monkeypatch.setattr(trained.ema, "plan_actions", spy)
+    monkeypatch.setattr(trained.ema, "plan", spy)
     trained.predict(obs)
     trained.predict(obs, target_return=0.3, guidance_weight=2.0, sampler="ddim", sampling_steps=2)
     monkeypatch.setattr(trained, "guidance_weight", 1.7)
@@ -106,14 +106,15 @@ def test_per_call_overrides_reach_the_planner(trained, monkeypatch):
 
 
 @pytest.mark.parametrize("override", [{"guidance_weight": 3.0}, {"target_return": -2.0},
-                                      {"sampler": "ddim", "ddim_steps": 2}])
+                                      {"sampler": "ddim", "steps": 2}])
 def test_guidance_return_and_sampler_change_the_planned_action(trained, override):
     history = torch.randn(2, TINY["history"], trained.model.state_dim, generator=torch.Generator().manual_seed(0))
     lengths = torch.tensor([1, 2])
-    args = {"target_return": 0.9, "guidance_weight": 1.2, "sampler": "ddpm", "ddim_steps": TINY["diffusion_steps"]}
+    args = {"target_return": 0.9, "guidance_weight": 1.2, "sampler": "ddpm", "steps": TINY["diffusion_steps"]}
 
     def plan(**kwargs):
-        return trained.ema.plan_actions(history, lengths, generator=torch.Generator().manual_seed(1), **kwargs)
+        g = torch.Generator().manual_seed(1)
+        return trained.ema.plan(history, lengths, draw=lambda shape: torch.randn(shape, generator=g), **kwargs)[0]
 
     base = plan(**args)
     assert torch.equal(base, plan(**args))
@@ -185,7 +186,7 @@ def test_predict_rejects_bad_observations(trained, observation, message):
 
 def test_predict_rejects_a_state_of_another_batch(trained):
     _, state = trained.predict(np.zeros((2, 9)))
-    with pytest.raises(ValueError, match="state must hold history"):
+    with pytest.raises(ValueError, match=r"state.history must have shape \(3, "):
         trained.predict(np.zeros((3, 9)), state=state)
 
 

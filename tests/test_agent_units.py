@@ -16,9 +16,9 @@ def test_gaussian_kl_matches_torch_distributions():
     g = torch.Generator().manual_seed(0)
     mu_q, ls_q, mu_p, ls_p = (torch.randn(50, 8, generator=g) for _ in range(4))
     expected = kl_divergence(Normal(mu_q, ls_q.exp()), Normal(mu_p, ls_p.exp())).sum(-1)
-    torch.testing.assert_close(gaussian_kl(mu_q, ls_q, mu_p, ls_p), expected)
-    standard = kl_divergence(Normal(mu_q, ls_q.exp()), Normal(torch.zeros(8), torch.ones(8))).sum(-1)
-    torch.testing.assert_close(gaussian_kl(mu_q, ls_q), standard)
+    torch.testing.assert_close(gaussian_kl(mu_q, ls_q, mu_p, ls_p).sum(-1), expected)
+    standard = kl_divergence(Normal(mu_q, ls_q.exp()), Normal(torch.zeros(8), torch.ones(8)))
+    torch.testing.assert_close(gaussian_kl(mu_q, ls_q), standard)  # per dim, for free bits
 
 
 def test_guidance_follows_eq_2_and_steers_towards_the_condition():
@@ -46,7 +46,12 @@ def test_cosine_schedule(steps):
     torch.testing.assert_close(total, torch.ones(steps))
 
 
-@pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+def _draw(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return lambda shape: torch.randn(shape, generator=g)
+
+
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim", "warm"])
 def test_inpainting_keeps_the_history_rows_exactly(sampler):
     diffusion = GaussianDiffusion(10)
     g = torch.Generator().manual_seed(0)
@@ -58,11 +63,40 @@ def test_inpainting_keeps_the_history_rows_exactly(sampler):
         seen.append(x.clone())
         return torch.sin(x * 3 + k[:, None, None])  # any function: the check is on in-painting
 
-    out = diffusion.sample(denoise, known.shape, lambda x: torch.where(rows, known, x), lambda x: x, 0.5, g,
-                           sampler, ddim_steps=4)
+    def inpaint(x):
+        return torch.where(rows, known, x)
+
+    if sampler == "ddpm":
+        out = diffusion.ddpm(denoise, None, 10, inpaint, lambda x: x, 0.5, _draw(), known.shape)
+    elif sampler == "ddim":
+        out = diffusion.ddim(denoise, known.shape, 4, inpaint, lambda x: x, 0.5, _draw())
+    else:
+        out = diffusion.ddpm(denoise, torch.randn(known.shape, generator=g), 3, inpaint, lambda x: x, 0.5, _draw())
+    assert len(seen) == {"ddpm": 10, "ddim": 4, "warm": 3}[sampler]
     for x in [*seen, out]:
         assert torch.equal(torch.where(rows, x, 0), torch.where(rows, known, 0))
     assert not torch.equal(torch.where(rows, 0, out), torch.where(rows, 0, known))
+
+
+def test_a_warm_start_re_noises_the_guess_to_step_k_and_denoises_in_k_steps():
+    diffusion = GaussianDiffusion(20)
+    guess = torch.randn(2, 8, 3, generator=torch.Generator().manual_seed(3))
+    seen = []
+
+    def oracle(x, k):  # the noise that separates x from the guess: x_0 is predicted as the guess at every step
+        seen.append((int(k[0]), x.clone()))
+        return (x - diffusion._at(diffusion.sqrt_alphas_cumprod, k) * guess) / diffusion._at(
+            diffusion.sqrt_one_minus_alphas_cumprod, k)
+
+    out = diffusion.ddpm(oracle, guess, 4, lambda x: x, lambda x: x, 0.5, _draw(7))
+    assert [k for k, _ in seen] == [3, 2, 1, 0]
+    expected_start = diffusion.q_sample(guess, torch.full((2,), 3), 0.5 * _draw(7)(guess.shape))
+    torch.testing.assert_close(seen[0][1], expected_start)
+    torch.testing.assert_close(out, guess)
+    with pytest.raises(ValueError, match="1 <= steps <= 20"):
+        diffusion.ddpm(oracle, guess, 21, lambda x: x, lambda x: x, 0.5, _draw())
+    with pytest.raises(ValueError, match="all 20 steps"):
+        diffusion.ddpm(oracle, None, 5, lambda x: x, lambda x: x, 0.5, _draw(), guess.shape)
 
 
 def _labelled_episodes(lengths, obs_dim=3, act_dim=2):
@@ -102,30 +136,35 @@ def test_windows_never_cross_episodes_and_pad_with_masked_zeros():
     assert np.array_equal(valid.sum(1), np.minimum(config.horizon, n + 1 - t0))
     times = batch["obs"][..., 1]
     assert np.all((times == t0[:, None] + 1 + np.arange(config.horizon)) | ~valid)  # consecutive steps
-    future = batch["future_obs"][..., 0]
-    assert np.all((future == first[..., None]) | (future == 0))
-    n_obs, n_actions = batch["future_n_obs"], batch["future_n_actions"]
-    assert np.array_equal((future != 0).sum(-1), n_obs)
-    assert np.array_equal((batch["future_actions"][..., 0] != 0).sum(-1), n_actions)
-    # Observations run one step past actions: the valid tokens are a prefix o, a, o, a, ..., o.
-    assert np.all((n_actions == n_obs) | (n_actions == np.maximum(n_obs - 1, 0)))
-    assert np.all(((n_actions == n_obs) & (n_obs > 0)) <= (n_obs == config.future_length))
+    # The future stream: steps t0+u .. t0+H-1+u+L-1 of the same episode, zeros past its end.
+    stream = batch["stream_obs"][..., 1]
+    steps = t0[:, None] + config.future_offset + np.arange(config.horizon + config.future_length - 1)
+    obs_valid, action_valid = batch["stream_obs_valid"], batch["stream_action_valid"]
+    assert np.array_equal(obs_valid, steps <= n[:, None]) and np.array_equal(action_valid, steps < n[:, None])
+    assert np.all((stream == steps + 1) | ~obs_valid) and np.all(stream[~obs_valid] == 0)
+    assert np.all((batch["stream_obs"][..., 0] == first) | ~obs_valid)
+    assert np.all(batch["stream_actions"][~action_valid] == 0)
+    assert np.all((batch["stream_actions"][..., 0] == first) | ~action_valid)
 
 
-def test_padded_rows_do_not_change_the_loss():
+def test_padded_rows_and_future_tokens_do_not_change_any_loss():
     config = make_config("cpu", horizon=8, history=2, future_length=4, encoder_dropout=0.0)
     sampler = WindowSampler(_labelled_episodes([3, 4]), config, _identity_normalizer(3), _identity_normalizer(2))
     batch = sampler.sample(16, np.random.default_rng(1))
-    assert not batch["row_valid"].all()
+    assert not batch["row_valid"].all() and not batch["stream_obs_valid"].all()
     model = FutureDDModel(3, 2, config)
     poisoned = dict(batch)
     poisoned["obs"] = torch.where(batch["row_valid"][..., None], batch["obs"], torch.full_like(batch["obs"], 1e3))
     poisoned["actions"] = torch.where(batch["action_valid"][..., None], batch["actions"], 1e3)
+    poisoned["stream_obs"] = torch.where(batch["stream_obs_valid"][..., None], batch["stream_obs"], -1e3)
+    poisoned["stream_actions"] = torch.where(batch["stream_action_valid"][..., None], batch["stream_actions"], 1e3)
     clean, dirty = _losses(model, batch), _losses(model, poisoned)
-    # The KL terms and the inverse loss only ever read valid rows. (The denoiser's
-    # convolutions still see padded rows as inputs, so only its targets are masked.)
-    for name in ("kl_standard", "kl_prior", "inverse"):
+    for name in ("kl_standard", "kl_prior", "diffusion", "inverse"):
         assert dirty[name] == pytest.approx(clean[name], rel=1e-6), name
+    # The poison reaches the model: a valid row changed moves the losses.
+    moved = dict(batch)
+    moved["obs"] = batch["obs"] + 0.5 * batch["row_valid"][..., None]
+    assert _losses(model, moved)["diffusion"] != pytest.approx(clean["diffusion"], rel=1e-6)
 
 
 def _losses(model, batch):
@@ -168,17 +207,8 @@ def test_planned_trajectories_stay_in_the_clipped_range():
     """DDPM's last steps amplify x_0 errors ~30x (betas clipped at 0.999): unclipped latents blew up."""
     config = make_config("cpu", horizon=8, history=2)
     model = FutureDDModel(3, 2, config).eval()
-    captured = {}
-    sample = model.diffusion.sample
-
-    def spy(*args, **kwargs):
-        captured["x"] = sample(*args, **kwargs)
-        return captured["x"]
-
-    model.diffusion.sample = spy
     history = torch.zeros(4, config.history, model.state_dim)
-    model.plan_actions(history, torch.tensor([1, 2, 2, 1]), 0.9, 1.2, torch.Generator().manual_seed(0), "ddpm",
-                       config.diffusion_steps)
-    planned = captured["x"][:, config.history:]
+    _, x0 = model.plan(history, torch.tensor([1, 2, 2, 1]), 0.9, 1.2, _draw(), "ddpm", config.diffusion_steps)
+    planned = x0[:, config.history:]
     assert planned[..., :3].abs().max() <= 1.0 + 1e-4
     assert planned[..., 3:].abs().max() <= config.latent_clip + 1e-4

@@ -9,9 +9,30 @@ unconditional (empty) condition of classifier-free guidance.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import nn
+
+#: Below this many (batch x horizon) rows, PyTorch's native convolution beats oneDNN's on the CPU: oneDNN has a
+#: fixed cost per call (~0.18 ms here) that dominates tiny batches. Measured on the cpu preset, one torch thread:
+#: a U-Net pass for one env (batch 2, both guidance passes) takes 4.6 ms native against 8.7 ms with oneDNN; the
+#: two are even at batch 8 (128 rows).
+NATIVE_CONV_ROWS = 100
+
+
+@contextmanager
+def conv_backend_for(rows: int, device: torch.device) -> Iterator[None]:
+    """The faster CPU convolution for ``rows`` = batch x horizon (a no-op off the CPU)."""
+    use_native = device.type == "cpu" and rows < NATIVE_CONV_ROWS and torch.backends.mkldnn.enabled
+    if use_native:
+        torch.backends.mkldnn.enabled = False
+    try:
+        yield
+    finally:
+        if use_native:
+            torch.backends.mkldnn.enabled = True
 
 
 class SinusoidalEmbedding(nn.Module):

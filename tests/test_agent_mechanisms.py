@@ -1,0 +1,337 @@
+"""The banded future encoder, warm-start planning, per-episode noise, and the latent mechanisms beyond the paper."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from benchmarking import evaluate
+from futuredd_agent import FutureDD, make_config
+from futuredd_agent.data import Normalizer, WindowSampler
+from futuredd_agent.model import FutureDDModel
+from futuredd_agent.nets.future import FutureEncoder
+from tests.agent_job import TINY, tiny_agent, tiny_episodes
+
+# ------------------------------------------------------------------ the banded encoder
+L, H = 4, 6
+S = H + L - 1
+
+
+def _stream(b=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs, actions = torch.randn(b, S, 5, generator=g), torch.randn(b, S, 2, generator=g)
+    valid = torch.ones(b, S, dtype=torch.bool)
+    obs_valid, action_valid = valid.clone(), valid.clone()
+    obs_valid[1, 6:], action_valid[1, 5:] = False, False  # an episode that ends inside the stream
+    obs_valid[2], action_valid[2] = False, False  # no future at all
+    return obs, actions, obs_valid, action_valid
+
+
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_banded_encoder_matches_the_per_row_reference(layers):
+    torch.manual_seed(0)
+    encoder = FutureEncoder(5, 2, 3, L, embed=16, layers=layers, heads=2, dropout=0.0)
+    inputs = _stream()
+    for banded, per_row in zip(encoder(*inputs), encoder.forward_per_row(*inputs), strict=True):
+        assert banded.shape == (3, H, 3)
+        torch.testing.assert_close(banded, per_row, atol=1e-5, rtol=0)
+        assert torch.isfinite(banded).all()
+
+
+@pytest.mark.parametrize("layers", [1, 3])
+def test_row_t_depends_on_exactly_its_own_future_tokens(layers):
+    torch.manual_seed(0)
+    encoder = FutureEncoder(5, 2, 3, L, embed=16, layers=layers, heads=2, dropout=0.0)
+    obs, actions, obs_valid, action_valid = (x[:1] for x in _stream())
+    base_mu, _ = encoder(obs, actions, obs_valid, action_valid)
+    for step in range(S):
+        for which in ("obs", "action"):
+            o, a = obs.clone(), actions.clone()
+            (o if which == "obs" else a)[0, step] += 3.0
+            mu, _ = encoder(o, a, obs_valid, action_valid)
+            changed = (mu - base_mu).abs().amax(-1)[0] > 1e-6
+            inside = torch.tensor([t <= step < t + L for t in range(H)])
+            assert torch.equal(changed, inside), (step, which, changed, inside)
+
+
+def test_padding_tokens_are_out_of_the_attention():
+    torch.manual_seed(0)
+    encoder = FutureEncoder(5, 2, 3, L, embed=16, layers=2, heads=2, dropout=0.0)
+    obs, actions, obs_valid, action_valid = _stream()
+    clean = encoder(obs, actions, obs_valid, action_valid)[0]
+    poisoned = encoder(torch.where(obs_valid[..., None], obs, 1e4), torch.where(action_valid[..., None], actions, -1e4),
+                       obs_valid, action_valid)[0]
+    torch.testing.assert_close(clean, poisoned)
+    assert torch.allclose(clean[2], clean[2, :1].expand(H, -1))  # no future: every row is the summary alone
+
+
+# -------------------------------------------------------------- losses and gradients
+def _tiny(**overrides) -> FutureDD:
+    env = gym.make("pomdp_envs/Hopper-D2-v0")
+    return FutureDD(env.observation_space, env.action_space, config="cpu", seed=0,
+                    mask=env.get_wrapper_attr("observation_mask"), **{**TINY, **overrides})
+
+
+def _model_and_batch(seed=0, **overrides):
+    agent = _tiny(**overrides)
+    episodes = agent.masked_episodes(tiny_episodes())
+    normalizer = Normalizer.fit(np.concatenate(episodes.observations))
+    batch = WindowSampler(episodes, agent.config, normalizer, agent.action_normalizer).sample(
+        8, np.random.default_rng(seed))
+    return agent.model, batch
+
+
+def _encoder_grad(model, batch, seed=0) -> float:
+    model.zero_grad(set_to_none=True)
+    torch.manual_seed(seed)
+    model.loss(batch)[0].backward()
+    grads = [p.grad for p in model.encoder.parameters()]
+    return sum(float(g.abs().sum()) for g in grads if g is not None)
+
+
+@pytest.mark.parametrize("only", ["diffusion", "inverse"])
+def test_the_diffusion_and_inverse_losses_train_the_encoder_and_detach_latent_stops_them(only):
+    """With beta = 0, the KL terms put no gradient into the encoder (kl_prior reads sg(q))."""
+    weights = {"lambda_diff": float(only == "diffusion"), "lambda_inv": float(only == "inverse")}
+    model, batch = _model_and_batch(beta=0.0, **weights)
+    assert _encoder_grad(model, batch) > 0
+    model, batch = _model_and_batch(beta=0.0, detach_latent=True, **weights)
+    assert _encoder_grad(model, batch) == 0
+
+
+def test_free_bits_remove_the_kl_gradient_below_the_floor():
+    model, batch = _model_and_batch(lambda_diff=0.0, lambda_inv=0.0, beta=1.0)
+    assert _encoder_grad(model, batch) > 0
+    model, batch = _model_and_batch(lambda_diff=0.0, lambda_inv=0.0, beta=1.0, free_bits=1e6)
+    assert _encoder_grad(model, batch) == 0
+
+
+def _unet_input(model, batch, seed=0):
+    seen = {}
+    forward = model.unet.forward
+
+    def spy(x, *args):
+        seen["x"] = x.detach().clone()
+        return forward(x, *args)
+
+    model.unet.forward = spy
+    torch.manual_seed(seed)
+    model.loss(batch)
+    return seen["x"]
+
+
+@pytest.mark.parametrize("inpaint", ["full", "obs"])
+def test_which_channels_are_in_painted_and_which_are_in_the_diffusion_loss(inpaint):
+    model, batch = _model_and_batch(latent_inpaint=inpaint)
+    c, obs_dim, dim, h = model.config.history, model.obs_dim, model.state_dim, model.config.horizon
+    targets = model.diffusion_targets(batch["row_valid"])
+    assert targets.shape == (8, h, dim)
+    assert not targets[:, :c, :obs_dim].any()  # observed history: in-painted, never a target
+    assert torch.equal(targets[:, c:], batch["row_valid"][:, c:, None].expand(-1, -1, dim))
+    assert torch.equal(targets[:, :c, obs_dim:], batch["row_valid"][:, :c, None].expand(-1, -1, dim - obs_dim)
+                       if inpaint == "obs" else torch.zeros_like(targets[:, :c, obs_dim:]))
+    # The denoiser's input: observed history as it is; history z clean when in-painted, noised otherwise.
+    x = _unet_input(model, batch)
+    torch.testing.assert_close(x[:, :c, :obs_dim], batch["obs"][:, :c])
+    encode = model.encode
+    model.encode = lambda b: (encode(b)[0] + 5.0, encode(b)[1])
+    shift = (_unet_input(model, batch) - x)[:, :c, obs_dim:]
+    if inpaint == "full":
+        torch.testing.assert_close(shift, torch.full_like(shift, 5.0))
+    else:
+        assert (shift < 5.0 - 1e-3).any() and (shift > 0).all()  # scaled by sqrt(alpha_bar_k) < 1
+
+
+def test_prior_history_prob_one_in_paints_the_prior_mean():
+    model, batch = _model_and_batch(prior_history_prob=1.0)
+    c, obs_dim = model.config.history, model.obs_dim
+    x = _unet_input(model, batch)
+    with torch.no_grad():
+        mu_p, _ = model.prior(batch["obs"], batch["row_returns"][..., None])
+    torch.testing.assert_close(x[:, :c, obs_dim:], mu_p[:, :c])
+
+
+def test_bad_mechanism_settings_are_clear_errors():
+    with pytest.raises(ValueError, match="latent_inpaint must be"):
+        make_config("cpu", latent_inpaint="z")
+    with pytest.raises(ValueError, match="need latent_inpaint='full'"):
+        make_config("cpu", latent_inpaint="obs", select_samples=8)
+    with pytest.raises(ValueError, match="prior_history_prob"):
+        make_config("cpu", prior_history_prob=1.5)
+    make_config("cpu", variant="dd", latent_inpaint="obs")  # no latent: nothing to conflict with
+
+
+def test_a_deeper_prior_has_more_hidden_layers():
+    assert len(FutureDDModel(5, 2, make_config("cpu", prior_layers=3)).prior.embed) == 6
+
+
+# ---------------------------------------------------------------------------- planning
+@pytest.fixture(scope="module")
+def trained():
+    agent = tiny_agent()
+    agent.learn(tiny_episodes(), total_steps=3, progress_bar=False)
+    return agent
+
+
+def test_sample_and_select_keeps_the_sample_with_the_highest_head_value():
+    model = FutureDDModel(5, 2, make_config("cpu", **TINY, select_samples=16)).eval()
+    model.return_head.forward = lambda obs, z: z[..., 0] - (z[..., 1] - 0.3) ** 2
+    g = torch.Generator().manual_seed(0)
+    drawn = {}
+
+    def draw(shape):
+        drawn["noise"] = torch.randn(shape, generator=g)
+        return drawn["noise"]
+
+    obs = torch.randn(4, 5)
+    with torch.no_grad():
+        z = model.latent(obs, 0.5, draw)
+        mu, log_std = model.prior(obs, torch.full((4, 1), 0.5))
+    samples = mu[:, None] + log_std.exp()[:, None] * drawn["noise"]
+    scores = samples[..., 0] - (samples[..., 1] - 0.3) ** 2
+    torch.testing.assert_close(z, samples[torch.arange(4), scores.argmax(1)])
+    assert drawn["noise"].shape == (4, 16, model.config.latent_dim)
+
+
+def test_with_obs_inpainting_planning_never_calls_the_prior():
+    agent = _tiny(latent_inpaint="obs")
+    agent.learn(tiny_episodes(), total_steps=1, progress_bar=False)
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the prior was called while planning")
+
+    agent.ema.prior.forward = forbidden
+    obs = np.zeros((3, agent.observation_space.shape[0]))
+    state = None
+    for _ in range(4):  # past the history length, so every history row has been planned
+        actions, state = agent.predict(obs, state=state, deterministic=False)
+    assert actions.shape == (3, 3) and np.isfinite(actions).all()
+
+
+def _unet_calls(agent):
+    calls = []
+    forward = agent.ema.unet.forward
+
+    def spy(x, *args):
+        calls.append(x.shape[0])
+        return forward(x, *args)
+
+    agent.ema.unet.forward = spy
+    return calls
+
+
+def test_warm_start_plans_the_first_step_in_full_then_k_steps_from_the_previous_plan(trained):
+    agent = trained
+    calls = _unet_calls(agent)
+    obs = np.zeros((2, agent.observation_space.shape[0]))
+    _, state = agent.predict(obs, sampler="warm", sampling_steps=2)
+    assert len(calls) == agent.config.ddim_steps  # warm_first="ddim"
+    assert np.all(state.calls == 1) and np.abs(state.plans).sum() > 0
+    calls.clear()
+    _, state2 = agent.predict(obs, state=state, sampler="warm", sampling_steps=2)
+    assert len(calls) == 2
+    calls.clear()
+    _, state3 = agent.predict(obs, state=state2, episode_start=[True, False], sampler="warm", sampling_steps=2)
+    assert sorted(calls) == [2] * agent.config.ddim_steps + [2, 2]  # env 0 restarts in full, env 1 stays warm
+    assert list(state3.calls) == [1, 3] and list(state3.lengths) == [1, 2]
+    del agent.ema.unet.forward
+
+
+def test_warm_start_follows_the_previous_plan(trained):
+    """The warm sample starts from the previous plan: a different previous plan gives a different action."""
+    agent = trained
+    obs = np.zeros((1, agent.observation_space.shape[0]))
+    _, state = agent.predict(obs, sampler="warm", sampling_steps=1)
+    a, _ = agent.predict(obs, state=state, sampler="warm", sampling_steps=1)
+    b, _ = agent.predict(obs, state=state._replace(plans=state.plans + 0.8), sampler="warm", sampling_steps=1)
+    again, _ = agent.predict(obs, state=state, sampler="warm", sampling_steps=1)
+    np.testing.assert_array_equal(a, again)
+    assert not np.allclose(a, b)
+
+
+@pytest.mark.parametrize("steps", [0, TINY["diffusion_steps"] + 1])
+def test_bad_warm_steps_are_value_errors(trained, steps):
+    obs = np.zeros(trained.observation_space.shape[0])
+    with pytest.raises(ValueError, match="1 <= sampling_steps"):
+        trained.predict(obs, sampler="warm", sampling_steps=steps)
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        trained.predict(obs, sampler="fast")
+
+
+def test_warm_start_is_saved_with_the_agent(trained, tmp_path):
+    trained.sampler, trained.sampling_steps = "warm", 2
+    try:
+        trained.save(tmp_path / "agent")
+        loaded = FutureDD.load(tmp_path / "agent")
+    finally:
+        trained.sampler, trained.sampling_steps = "ddpm", trained.config.diffusion_steps
+    assert (loaded.sampler, loaded.sampling_steps) == ("warm", 2)
+    obs = np.zeros((2, trained.observation_space.shape[0]))
+    a, state = loaded.predict(obs)
+    b, _ = loaded.predict(obs, state=state)
+    a2, state2 = trained.predict(obs, sampler="warm", sampling_steps=2)
+    b2, _ = trained.predict(obs, state=state2, sampler="warm", sampling_steps=2)
+    np.testing.assert_array_equal(a, a2)
+    np.testing.assert_array_equal(b, b2)
+
+
+def test_an_old_two_part_state_is_a_clear_error(trained):
+    obs = np.zeros((2, trained.observation_space.shape[0]))
+    _, state = trained.predict(obs)
+    with pytest.raises(ValueError, match="AgentState"):
+        trained.predict(obs, state=(state.history, state.lengths))
+
+
+# ------------------------------------------------------------------ per-episode noise
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim", "warm"])
+def test_an_envs_plans_do_not_depend_on_the_rest_of_the_batch(trained, sampler):
+    dim, steps = trained.observation_space.shape[0], trained.config.sampling_steps_of(sampler)
+    observations = np.random.default_rng(0).normal(size=(6, 3, dim))
+    alone = batch = None
+    for obs in observations:  # past the history length, and warm from the second step on
+        _, alone = trained.predict(obs[:1], state=alone, deterministic=False, sampler=sampler, sampling_steps=steps)
+        _, batch = trained.predict(obs, state=batch, deterministic=False, sampler=sampler, sampling_steps=steps)
+        np.testing.assert_allclose(batch.plans[0], alone.plans[0], atol=1e-3)  # rounding, amplified by DDPM
+        assert not np.allclose(batch.plans[0], batch.plans[1], atol=1e-2)  # each episode its own noise
+
+
+@pytest.mark.parametrize("sampler", ["ddpm"])
+def test_futuredd_scores_do_not_depend_on_the_number_of_envs(trained, sampler):
+    """Up to float rounding: a batch of another size runs other convolution kernels (last digits differ).
+
+    (Warm starts carry the plan across steps, and the simulator then amplifies those last digits into
+    episodes a step or two longer or shorter: their batch independence is checked per plan, above.)
+    """
+    trained.sampler = sampler
+    trained.sampling_steps = trained.config.sampling_steps_of(sampler)
+
+    def run(n_envs):
+        return evaluate(trained, "pomdp_envs/Hopper-D2-v0", n_episodes=10, seed=3, n_envs=n_envs,
+                        max_episode_steps=100)
+
+    try:
+        results = [run(n) for n in (1, 3, 10)]
+        trained.set_random_seed(99)
+        reseeded = run(10)
+    finally:
+        trained.sampler, trained.sampling_steps = "ddpm", trained.config.diffusion_steps
+        trained.set_random_seed(trained.seed)
+    assert len(set(results[0].lengths)) > 1  # episodes end at different steps: finished envs stay in the batch
+    for result in results[1:]:
+        np.testing.assert_array_equal(result.lengths, results[0].lengths)
+        np.testing.assert_allclose(result.returns, results[0].returns, rtol=1e-3)
+    # The noise matters at this tolerance: other noise streams give other returns.
+    assert not np.allclose(reseeded.returns, results[0].returns, rtol=1e-3)
+
+
+def test_same_seed_same_actions_another_seed_other_actions(trained):
+    obs = np.random.default_rng(1).normal(size=(2, trained.observation_space.shape[0]))
+    a, _ = trained.predict(obs)
+    b, _ = trained.predict(obs)
+    np.testing.assert_array_equal(a, b)
+    trained.set_random_seed(5)
+    try:
+        c, _ = trained.predict(obs)
+    finally:
+        trained.set_random_seed(trained.seed)
+    assert not np.allclose(a, c)
