@@ -108,13 +108,15 @@ def bench_planning(agent: FutureDD, repeats: int, obs_dim: int = 9) -> list[dict
     return rows
 
 
-def run_preset(preset: str, batch_size: int | None, train_steps: int, rounds: int, latency_repeats: int) -> dict:
+def run_preset(preset: str, batch_size: int | None, train_steps: int, rounds: int, latency_repeats: int,
+               planning: bool = True) -> dict:
     agents, episodes = _agents(preset, batch_size)
     result = {"preset": preset, "batch_size": agents["dd"].config.batch_size, "horizon": agents["dd"].config.horizon}
     result.update(bench_training(agents, episodes, train_steps, rounds))
     result["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     result.update(bench_encoder(agents["futuredd"], episodes, max(2, latency_repeats)))
-    result["planning"] = {variant: bench_planning(agent, latency_repeats) for variant, agent in agents.items()}
+    result["planning"] = ({variant: bench_planning(agent, latency_repeats) for variant, agent in agents.items()}
+                          if planning else {})
     return result
 
 
@@ -141,6 +143,8 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--paper-batch", type=int, default=None,
                         help="training batch for the paper preset (default: its own, 32)")
+    parser.add_argument("--paper-planning", action="store_true",
+                        help="also time the paper preset's planning (a DDPM action for 10 envs takes minutes here)")
     parser.add_argument("--out", default="runs/bench/agent.json")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -148,7 +152,8 @@ def main(argv=None) -> None:
     for preset in args.presets:
         cheap = preset == "cpu"
         results.append(run_preset(preset, None if cheap else args.paper_batch, train_steps=10 if cheap else 1,
-                                  rounds=3 if cheap else 2, latency_repeats=5 if cheap else 1))
+                                  rounds=3 if cheap else 2, latency_repeats=5 if cheap else 1,
+                                  planning=cheap or args.paper_planning))
         _print(results[-1])
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
