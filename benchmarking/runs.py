@@ -21,7 +21,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from benchmarking.methods import check_method
+from benchmarking.methods import DIFFUSION_METHODS, check_method
+from futuredd_agent.config import make_config, parse_overrides
 
 #: ``report(run_id, phase, done, total)``: how a run tells the sweep where it is.
 Reporter = Callable[[str, str, int, int], None]
@@ -41,6 +42,9 @@ class RunSpec:
     eval_episodes: int = 10
     preset: str = "cpu"  # FutureDD's config preset; the baselines have one configuration
     max_episode_steps: int | None = None  # evaluation episodes' time limit; None: the env's (1000)
+    # FutureDD config overrides on top of the preset, as "key=value,key=value" (values in JSON), e.g.
+    # "latent_inpaint=\"obs\",beta=0.01"; part of the run id. Empty for the baselines.
+    config: str = ""
 
     def __post_init__(self):
         offline = check_method(self.method).offline
@@ -51,6 +55,10 @@ class RunSpec:
         elif self.kind != ONLINE:
             raise ValueError(f"{self.method} learns online, without a dataset: its kind must be {ONLINE!r}, "
                              f"not {self.kind!r}")
+        if self.config and self.method not in DIFFUSION_METHODS:
+            raise ValueError(f"config overrides are for {', '.join(DIFFUSION_METHODS)}, not {self.method}")
+        if self.method in DIFFUSION_METHODS:
+            make_config(self.preset, self.method, **self.overrides())  # an unknown key or a bad value raises now
         if self.steps < 1 or self.eval_episodes < 1:
             raise ValueError(f"steps and eval_episodes must be positive; got {self.steps}, {self.eval_episodes}")
 
@@ -69,9 +77,14 @@ class RunSpec:
         """The table row: dataset and mask, e.g. ``hopper-medium-replay (D2)``."""
         return f"{self.task.lower()}-{self.kind} ({self.mask})"
 
+    def overrides(self) -> dict[str, Any]:
+        """``config`` as keyword arguments of FutureDD."""
+        return parse_overrides(self.config)
+
     @property
     def run_id(self) -> str:
-        return f"{self.task.lower()}-{self.kind}-{self.mask}/{self.method}/seed{self.seed}"
+        method = f"{self.method}[{self.config}]" if self.config else self.method
+        return f"{self.task.lower()}-{self.kind}-{self.mask}/{method}/seed{self.seed}"
 
     def result_path(self, results_dir: str | Path) -> Path:
         return Path(results_dir) / f"{self.run_id}.json"
@@ -89,6 +102,8 @@ def finished(spec: RunSpec, results_dir: str | Path) -> bool:
     if not path.exists():
         return False
     saved = read_json(path).get("spec")
+    if isinstance(saved, dict):
+        saved = {"config": "", **saved}  # results written before specs had config overrides
     if saved != asdict(spec):
         raise ValueError(f"{path} holds a result of another configuration ({saved}); expected {asdict(spec)}. "
                          f"Use another results directory, or delete the file to rerun it")
@@ -120,7 +135,8 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
             data = load_masked(spec.dataset_id, spec.env_id)
     checkpoint_dir = spec.checkpoint_path(results_dir)
     model = train_method(spec.method, spec.env_id, data, spec.steps, spec.seed, spec.preset,
-                         progress=(lambda d, t: say("train", d, t)) if say else None, checkpoint_dir=checkpoint_dir)
+                         progress=(lambda d, t: say("train", d, t)) if say else None, checkpoint_dir=checkpoint_dir,
+                         overrides=spec.overrides())
     trained = time.perf_counter()
     if model_dir is not None:
         model.save(model_dir)

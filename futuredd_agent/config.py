@@ -6,6 +6,8 @@ Decision Diffuser and FutureDD w/oR are not separate classes: they are
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -180,3 +182,21 @@ def make_config(preset: str | FutureDDConfig = "cpu", variant: str = "futuredd",
     if unknown:
         raise ValueError(f"unknown FutureDD config keys {sorted(unknown)}")
     return replace(base, **{**VARIANTS[variant], **overrides})
+
+
+def parse_overrides(pairs: str | Sequence[str]) -> dict[str, Any]:
+    """Config overrides from text: ``"a=1,b=obs"`` or ``["a=1", "b=obs"]`` -> ``{"a": 1, "b": "obs"}``.
+
+    Each value is read as JSON where it parses (numbers, booleans, lists), else taken as a string.
+    """
+    items = pairs.split(",") if isinstance(pairs, str) else list(pairs)
+    overrides: dict[str, Any] = {}
+    for item in filter(None, (part.strip() for part in items)):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"config overrides are key=value pairs; got {item!r}")
+        try:
+            overrides[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key.strip()] = value.strip()
+    return overrides

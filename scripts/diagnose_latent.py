@@ -13,7 +13,6 @@ normalized score on the masked env; writes them all to ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -23,25 +22,12 @@ import torch
 
 import pomdp_envs  # noqa: F401  (registers the ids)
 from futuredd_agent import FutureDD
+from futuredd_agent.config import parse_overrides
 from futuredd_agent.diagnostics import latent_diagnostics
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root
 from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter
-
-
-def parse_overrides(pairs: list[str]) -> dict:
-    """``key=value`` pairs, each value read as JSON where it parses (numbers, booleans), else as a string."""
-    overrides = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--set takes key=value, not {pair!r}")
-        try:
-            overrides[key] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key] = value
-    return overrides
 
 
 def main(argv=None) -> None:

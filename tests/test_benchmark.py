@@ -1,6 +1,7 @@
 """The benchmark sweep: per-run JSONs, skipping finished runs, the table, the
 plot, and the Ray backend on a local Ray."""
 
+import dataclasses
 import json
 import queue
 import shutil
@@ -195,3 +196,24 @@ def test_git_commit_is_null_without_git_or_outside_a_checkout(tmp_path, monkeypa
         assert git_commit(tmp_path / "futuredd-0.1.0") is None
     monkeypatch.setenv("PATH", str(tmp_path / "no-git-here"))
     assert git_commit() is None
+
+
+def test_a_run_can_carry_futuredd_config_overrides():
+    spec = RunSpec("futuredd", "Hopper", "medium", "D2", 0, 10, config="latent_inpaint=obs,beta=0.01")
+    assert spec.overrides() == {"latent_inpaint": "obs", "beta": 0.01}
+    assert spec.run_id == "hopper-medium-D2/futuredd[latent_inpaint=obs,beta=0.01]/seed0"
+    assert RunSpec("dd", "Hopper", "medium", "D2", 0, 10).run_id == "hopper-medium-D2/dd/seed0"
+    with pytest.raises(ValueError, match="config overrides are for"):
+        RunSpec("td3bc", "Hopper", "medium", "D2", 0, 10, config="beta=1")
+    with pytest.raises(ValueError, match="unknown FutureDD config keys"):
+        RunSpec("futuredd", "Hopper", "medium", "D2", 0, 10, config="betta=1")
+    with pytest.raises(ValueError, match="latent_inpaint must be"):
+        RunSpec("futuredd", "Hopper", "medium", "D2", 0, 10, config="latent_inpaint=z")
+
+
+def test_a_result_written_before_config_overrides_still_counts_as_finished(tmp_path):
+    spec = RunSpec("dd", "Hopper", "medium", "D2", 0, 10)
+    saved = {k: v for k, v in dataclasses.asdict(spec).items() if k != "config"}
+    spec.result_path(tmp_path).parent.mkdir(parents=True)
+    spec.result_path(tmp_path).write_text(json.dumps({"spec": saved}))
+    assert finished(spec, tmp_path)

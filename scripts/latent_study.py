@@ -1,0 +1,174 @@
+"""The latent study: which mechanisms make FutureDD's future latent help, against Decision Diffuser.
+
+    python scripts/latent_study.py --steps 10000 --seeds 0 1 2 3 4 --out results/latent_study
+    python scripts/latent_study.py --configs dd fdd_obs --kinds medium-expert --seeds 0 --steps 4000 \\
+        --out results/latent_pilot                                  # a scaled-down pilot
+    python scripts/latent_study.py --out results/latent_study --report-only
+
+Each configuration (``CONFIGS``: a method and FutureDD config overrides, one
+source of truth) is trained on each dataset with each seed through the
+benchmark (``benchmarking.run_sweep``: one JSON per run in the benchmark's
+format, the same evaluation episodes for every method, resumable), its agent
+saved under ``--agents``. Every FutureDD agent is then diagnosed
+(``futuredd_agent.diagnostics.latent_diagnostics``, one JSON per run under
+``--out/diagnostics``). ``table.md`` holds, per dataset and configuration, the
+normalized score (mean ± std over seeds), the one-sided Welch t-test p-value of
+the configuration against DD (H1: its mean is higher), and the diagnostics
+averaged over the runs. Everything finished is skipped on a rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from benchmarking.report import load_results
+from benchmarking.runs import RunSpec
+from benchmarking.sweep import run_sweep
+from offline_data.minari_write import minari_root
+from offline_data.safe_io import write_json
+from pomdp_envs.cli import HelpFormatter
+
+#: name -> (benchmark method, FutureDD config overrides on top of the cpu preset). "futuredd" is the paper's
+#: algorithm at the cpu preset; the others each add mechanisms that are off in the paper preset.
+CONFIGS: dict[str, tuple[str, str]] = {
+    "dd": ("dd", ""),
+    "futuredd": ("futuredd", ""),
+    "fdd_obs": ("futuredd", "latent_inpaint=obs"),
+    "fdd_obs_b001": ("futuredd", "latent_inpaint=obs,beta=0.01"),
+    "fdd_consistent_b001": ("futuredd", "prior_history_prob=0.5,beta=0.01"),
+    "fdd_select_b001": ("futuredd", "select_samples=32,beta=0.01"),
+    "fdd_freebits": ("futuredd", "free_bits=0.1"),
+    "fdd_obs_freebits": ("futuredd", "latent_inpaint=obs,free_bits=0.1"),
+    "fdd_deep_prior_b001": ("futuredd", "prior_layers=3,beta=0.01"),
+}
+BASELINE = "dd"
+
+
+def spec_of(name: str, task: str, kind: str, mask: str, seed: int, steps: int, episodes: int) -> RunSpec:
+    method, config = CONFIGS[name]
+    return RunSpec(method, task, kind, mask, seed, steps, episodes, config=config)
+
+
+def config_name(record: dict) -> str:
+    spec = record["spec"]
+    for name, (method, config) in CONFIGS.items():
+        if spec["method"] == method and spec.get("config", "") == config:
+            return name
+    return f"{spec['method']}[{spec.get('config', '')}]"
+
+
+def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
+    import torch
+
+    from futuredd_agent import FutureDD
+    from futuredd_agent.diagnostics import latent_diagnostics
+    from offline_data.loading import load_masked
+
+    path = out / "diagnostics" / f"{spec.run_id}.json"
+    if path.exists() or spec.method == "dd":
+        return
+    torch.set_num_threads(1)
+    agent = FutureDD.load(agents / spec.run_id)
+    with minari_root(datasets_root):
+        data = load_masked(spec.dataset_id, spec.env_id)
+    write_json(path, {"run_id": spec.run_id, "latent": latent_diagnostics(agent, data)})
+
+
+def welch_p(values: list[float], baseline: list[float]) -> float | None:
+    """One-sided Welch t-test, H1: mean(values) > mean(baseline)."""
+    if len(values) < 2 or len(baseline) < 2:
+        return None
+    from scipy.stats import ttest_ind
+
+    return float(ttest_ind(values, baseline, equal_var=False, alternative="greater").pvalue)
+
+
+def table(out: Path) -> str:
+    scores: dict[tuple[str, str], list[float]] = {}
+    for record in load_results(out):
+        row = f"{record['spec']['task'].lower()}-{record['spec']['kind']} ({record['spec']['mask']})"
+        scores.setdefault((row, config_name(record)), []).append(record["scores"]["mean_normalized"])
+    names = [n for n in CONFIGS if any(c == n for _, c in scores)]
+    rows = list(dict.fromkeys(r for r, _ in scores))
+    lines = ["| dataset | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for row in rows:
+        cells = []
+        for name in names:
+            values = scores.get((row, name), [])
+            if not values:
+                cells.append("–")
+                continue
+            cell = f"{np.mean(values):.1f} ± {np.std(values, ddof=1) if len(values) > 1 else 0:.1f} (n={len(values)})"
+            p = welch_p(values, scores.get((row, BASELINE), [])) if name != BASELINE else None
+            cells.append(cell + (f", p={p:.3f}" if p is not None else ""))
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    lines += ["", "Normalized score: mean ± std (ddof=1) over seeds of each seed's mean over its evaluation episodes; "
+              f"p: one-sided Welch t-test against {BASELINE} on the same dataset (H1: higher).", ""]
+    lines += _diagnostics_table(out)
+    return "\n".join(lines)
+
+
+def _diagnostics_table(out: Path) -> list[str]:
+    stats: dict[str, list[dict]] = {}
+    names = {r["run_id"]: config_name(r) for r in load_results(out)}
+    for path in sorted((out / "diagnostics").rglob("*.json")):
+        record = json.loads(path.read_text())
+        if record["run_id"] in names:
+            stats.setdefault(names[record["run_id"]], []).append(record["latent"])
+    if not stats:
+        return []
+    lines = ["| configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, z from "
+             "encoder / prior / zeros |", "|---|---|---|---|---|"]
+    for name in (n for n in CONFIGS if n in stats):
+        runs = stats[name]
+        kl = np.mean([r["kl_standard"] for r in runs])
+        spread = np.mean([np.mean(r["encoder_mu_std"]) for r in runs])
+        mse = [np.mean([r["inverse_mse"][k] for r in runs]) for k in ("encoder_mean", "prior_mean", "zeros")]
+        lines.append(f"| {name} | {len(runs)} | {kl:.3f} | {spread:.3f} | "
+                     + " / ".join(f"{m:.4f}" for m in mse) + " |")
+    lines.append("")
+    lines.append("Diagnostics on 512 training windows per run, with the planning (EMA) networks, averaged over runs.")
+    return lines
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    parser.add_argument("--task", default="Hopper")
+    parser.add_argument("--kinds", nargs="+", default=["medium-replay", "medium", "medium-expert"])
+    parser.add_argument("--mask", default="D2")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--steps", type=int, default=10_000, help="gradient steps per run")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per run")
+    parser.add_argument("--out", default="results/latent_study")
+    parser.add_argument("--agents", default="runs/latent_study/agents", help="where the trained agents go")
+    parser.add_argument("--root", default=None, help="Minari datasets root")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args(argv)
+    out, agents = Path(args.out), Path(args.agents)
+    # Seed-major: a study cut off early has every cell, with fewer seeds.
+    specs = [spec_of(name, args.task, kind, args.mask, seed, args.steps, args.episodes)
+             for seed in args.seeds for kind in args.kinds for name in args.configs]
+    if not args.report_only:
+        outcome = run_sweep(specs, out, args.root, workers=args.workers, progress=False,
+                            model_dirs={s.run_id: agents / s.run_id for s in specs})
+        print(f"{len(outcome.completed)} runs done, {len(outcome.skipped)} skipped, {len(outcome.failed)} failed",
+              flush=True)
+        done = [s for s in specs if s.run_id not in outcome.failed and (agents / s.run_id).exists()]
+        with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as pool:
+            for future in [pool.submit(diagnose, s, out, agents, args.root) for s in done]:
+                future.result()
+    text = table(out)
+    (out / "table.md").write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
