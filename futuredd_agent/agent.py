@@ -396,7 +396,10 @@ class FutureDD:
             tmp.mkdir()
             write_tensors(tmp / WEIGHTS, self._weights())
             (tmp / AGENT_JSON).write_text(json.dumps(self._agent_json(), indent=2))
-            write_tensors(tmp / TRAINER_WEIGHTS, {**optimizer_tensors, "torch_rng": torch.get_rng_state()})
+            rngs = {"torch_rng": torch.get_rng_state()}
+            if self.device.type == "cuda":  # the loss draws its noise on the model's device
+                rngs["cuda_rng"] = torch.cuda.get_rng_state(self.device)
+            write_tensors(tmp / TRAINER_WEIGHTS, {**optimizer_tensors, **rngs})
             trainer = {"optimizer": structure, "data_rng": self._data_rng.bit_generator.state,
                        "dataset": self._dataset_fingerprint}
             (tmp / TRAINER_JSON).write_text(json.dumps(trainer))
@@ -424,6 +427,8 @@ class FutureDD:
         self.obs_normalizer, self.num_timesteps = obs_normalizer, num_timesteps
         self.optimizer.load_state_dict(optimizer_state)
         torch.set_rng_state(torch_rng)
+        if self.device.type == "cuda" and "cuda_rng" in tensors:
+            torch.cuda.set_rng_state(tensors["cuda_rng"], self.device)
         self._data_rng.bit_generator.state = data_rng
 
 

@@ -200,3 +200,15 @@ def parse_overrides(pairs: str | Sequence[str]) -> dict[str, Any]:
         except json.JSONDecodeError:
             overrides[key.strip()] = value.strip()
     return overrides
+
+
+def preset_differences(preset: str = "cpu", reference: str = "paper") -> list[tuple[str, Any, Any]]:
+    """(field, reference's value, preset's value) for every field where ``preset`` departs from ``reference``."""
+    ours, theirs = make_config(preset).to_dict(), make_config(reference).to_dict()
+    return [(name, theirs[name], ours[name]) for name in ours if ours[name] != theirs[name]]
+
+
+if __name__ == "__main__":  # python -m futuredd_agent.config: how the cpu preset departs from the paper's
+    print("| field | paper | cpu |\n|---|---|---|")
+    for name, paper, cpu in preset_differences():
+        print(f"| `{name}` | {paper} | {cpu} |")

@@ -73,10 +73,10 @@ def bench_training(agents, episodes, steps_per_round: int, rounds: int) -> dict:
             "futuredd_over_dd": rates["futuredd"] / rates["dd"]}
 
 
-def bench_encoder(agent: FutureDD, episodes, repeats: int) -> dict:
+def bench_encoder(agent: FutureDD, episodes, repeats: int, batch_size: int) -> dict:
     sampler = WindowSampler(agent.masked_episodes(episodes), agent.config, agent.obs_normalizer,
                             agent.action_normalizer)
-    batch = sampler.sample(agent.config.batch_size, np.random.default_rng(0))
+    batch = sampler.sample(batch_size, np.random.default_rng(0))
     encoder = agent.model.encoder
     inputs = (batch["stream_obs"], batch["stream_actions"], batch["stream_obs_valid"], batch["stream_action_valid"])
 
@@ -88,7 +88,8 @@ def bench_encoder(agent: FutureDD, episodes, repeats: int) -> dict:
     for name, forward in (("banded", encoder.forward), ("per_row", encoder.forward_per_row)):
         step(forward)
         times[name] = _timed(lambda f=forward: step(f), repeats)
-    return {"encoder_banded_ms": 1000 * times["banded"], "encoder_per_row_ms": 1000 * times["per_row"],
+    return {"encoder_batch": batch_size, "encoder_banded_ms": 1000 * times["banded"],
+            "encoder_per_row_ms": 1000 * times["per_row"],
             "encoder_per_row_over_banded": times["per_row"] / times["banded"]}
 
 
@@ -114,7 +115,10 @@ def run_preset(preset: str, batch_size: int | None, train_steps: int, rounds: in
     result = {"preset": preset, "batch_size": agents["dd"].config.batch_size, "horizon": agents["dd"].config.horizon}
     result.update(bench_training(agents, episodes, train_steps, rounds))
     result["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    result.update(bench_encoder(agents["futuredd"], episodes, max(2, latency_repeats)))
+    # The per-row reference holds B*H sequences of 2L tokens: at the paper's size (32 x 100 x 40 tokens, 512 wide)
+    # that alone needs tens of GiB, so the paper preset's encoders are compared at batch 4.
+    encoder_batch = result["batch_size"] if preset == "cpu" else min(4, result["batch_size"])
+    result.update(bench_encoder(agents["futuredd"], episodes, max(2, latency_repeats), encoder_batch))
     result["planning"] = ({variant: bench_planning(agent, latency_repeats) for variant, agent in agents.items()}
                           if planning else {})
     return result
@@ -123,7 +127,8 @@ def run_preset(preset: str, batch_size: int | None, train_steps: int, rounds: in
 def _print(result: dict) -> None:
     print(f"\n{result['preset']} preset (batch {result['batch_size']}, H={result['horizon']}): training "
           f"FutureDD {result['futuredd_steps_per_s']:.2f} steps/s, DD {result['dd_steps_per_s']:.2f}, "
-          f"ratio {result['futuredd_over_dd']:.2f}; encoder banded {result['encoder_banded_ms']:.1f} ms, per-row "
+          f"ratio {result['futuredd_over_dd']:.2f}; encoder (batch {result['encoder_batch']}) banded "
+          f"{result['encoder_banded_ms']:.1f} ms, per-row "
           f"{result['encoder_per_row_ms']:.1f} ms ({result['encoder_per_row_over_banded']:.1f}x); peak memory "
           f"{result['peak_rss_gib']:.1f} GiB")
     for variant, rows in result["planning"].items():

@@ -212,3 +212,13 @@ def test_planned_trajectories_stay_in_the_clipped_range():
     planned = x0[:, config.history:]
     assert planned[..., :3].abs().max() <= 1.0 + 1e-4
     assert planned[..., 3:].abs().max() <= config.latent_clip + 1e-4
+
+
+def test_preset_differences_list_every_field_where_cpu_departs_from_paper():
+    from futuredd_agent.config import preset_differences
+
+    differences = {name: (paper, cpu) for name, paper, cpu in preset_differences()}
+    assert differences["horizon"] == (100, 16) and differences["diffusion_steps"] == (200, 20)
+    assert "guidance_weight" not in differences  # the same in both
+    for name, (paper, cpu) in differences.items():
+        assert make_config("paper").to_dict()[name] == paper and make_config("cpu").to_dict()[name] == cpu
