@@ -16,14 +16,17 @@ Kinds (D4RL's recipe, DESIGN.md "Datasets"):
   it has twice the steps, as D4RL's 2M).
 
 Every episode is complete and reset with its own seed (stored in the dataset),
-so that it can be replayed alone.
+so that it can be replayed alone. Each part's episodes are reset from their own
+seed stream, ``episode_seeds(seed, kind code, part index)``, and its policy has
+its own seed; the seeds, the part and its policy are stored with every
+episode (``part_metadata``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import closing, contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -191,12 +194,29 @@ def _collect(task: str, kind: str, steps: int, num_envs: int, seed: int, mode: s
         episodes: list[Episode] = []
         for index, segment in enumerate(parts):
             key = (seed, _KIND_CODES[kind], index) + (() if part is None else (part,))
-            policy = make_policy(segment, envs.single_observation_space, envs.single_action_space,
-                                 int(np.random.default_rng(key).integers(2**31 - 1)))
+            policy_seed = int(np.random.default_rng(key).integers(2**31 - 1))
+            policy = make_policy(segment, envs.single_observation_space, envs.single_action_space, policy_seed)
             budget = max(1, round(steps * segment.share))
             desc = f"{task} {kind}" + (f" [{segment.name}]" if len(parts) > 1 else "")
-            episodes += collect_episodes(envs, policy, budget, episode_seeds(*key), progress, desc)
+            played = collect_episodes(envs, policy, budget, episode_seeds(*key), progress, desc)
+            metadata = part_metadata(segment, index, policy_seed, part)
+            episodes += [replace(episode, metadata={**episode.metadata, **metadata}) for episode in played]
         return episodes
+
+
+def part_metadata(segment: Segment, index: int, policy_seed: int, worker: int | None = None) -> dict:
+    """What is stored with each episode of a part (beside its reset seed): the part, the policy that played it
+    (a shipped checkpoint's path under ``offline_data/checkpoints``, or ``uniform-random``), whether its
+    actions were deterministic, and the policy's seed; ``worker`` with ``workers`` > 1."""
+    if segment.checkpoint is None:
+        policy = "uniform-random"
+    elif segment.checkpoint.is_relative_to(SHIPPED_DIR):
+        policy = segment.checkpoint.relative_to(SHIPPED_DIR).as_posix()
+    else:
+        policy = str(segment.checkpoint)
+    metadata = {"part": segment.name, "part_index": index, "policy": policy,
+                "deterministic": segment.deterministic, "policy_seed": policy_seed}
+    return metadata if worker is None else {**metadata, "worker": worker}
 
 
 _steps_done = None  # a worker's shared step counter (set by _init_worker)

@@ -106,10 +106,12 @@ def write_dataset(dataset_id: str, episodes: Sequence[Episode], env_id: str, *, 
     try:
         with minari_root(tmp_root), warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*is set to None.*", category=UserWarning)
-            minari.create_dataset_from_buffers(
+            dataset = minari.create_dataset_from_buffers(
                 dataset_id, buffer=to_buffers(episodes), env=env_id, eval_env=env_id,
                 ref_min_score=float(ref_scores[0]), ref_max_score=float(ref_scores[1]), data_format="hdf5",
                 algorithm_name=algorithm_name, author=AUTHOR, description=description)
+            if any(ep.metadata for ep in episodes):  # beside the seed, in each episode's attributes
+                dataset.storage.update_episode_metadata([dict(ep.metadata) for ep in episodes])
         final = root / dataset_id
         _ensure_namespace(dataset_id, root)
         _replace_dir(tmp_root / dataset_id, final, force, trash=tmp_root / "old")

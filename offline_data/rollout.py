@@ -10,7 +10,7 @@ stepped without a reset).
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
@@ -22,7 +22,10 @@ Policy = Callable[[np.ndarray], np.ndarray]
 
 @dataclass(frozen=True)
 class Episode:
-    """One complete episode: ``observations`` has one row more than the steps."""
+    """One complete episode: ``observations`` has one row more than the steps.
+
+    ``metadata`` (str, int, float or bool values) is stored with the episode beside its seed: the collector
+    names the dataset part and the policy that played it (``offline_data.collect``)."""
 
     seed: int
     observations: np.ndarray
@@ -30,6 +33,7 @@ class Episode:
     rewards: np.ndarray
     terminations: np.ndarray
     truncations: np.ndarray
+    metadata: dict = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
