@@ -28,6 +28,7 @@ class FutureDDConfig:
     encoder_layers: int = 1
     encoder_heads: int = 2
     encoder_dropout: float = 0.0  # PDT uses 0.1; on the CPU dropout costs a fifth of a step
+    encoder_token_mlp: bool = True  # an MLP on the stream's tokens in every layer but the last (FutureEncoder)
     prior_hidden: int = 128
     log_std_min: float = -10.0
     log_std_max: float = 2.0

@@ -29,7 +29,7 @@ class FutureDDModel(nn.Module):
         if config.uses_latent:
             self.encoder = FutureEncoder(obs_dim, action_dim, config.latent_dim, config.future_length,
                                          config.encoder_embed, config.encoder_layers, config.encoder_heads,
-                                         config.encoder_dropout, log_std_range)
+                                         config.encoder_dropout, log_std_range, config.encoder_token_mlp)
             self.prior = Prior(obs_dim, config.latent_dim, config.prior_condition == "obs_return",
                                config.prior_hidden, log_std_range, config.prior_layers)
             if config.select_samples:

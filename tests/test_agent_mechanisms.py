@@ -38,10 +38,10 @@ def test_banded_encoder_matches_the_per_row_reference(layers):
         assert torch.isfinite(banded).all()
 
 
-@pytest.mark.parametrize("layers", [1, 3])
-def test_row_t_depends_on_exactly_its_own_future_tokens(layers):
+@pytest.mark.parametrize("layers, token_mlp", [(1, True), (3, True), (3, False)])
+def test_row_t_depends_on_exactly_its_own_future_tokens(layers, token_mlp):
     torch.manual_seed(0)
-    encoder = FutureEncoder(5, 2, 3, L, embed=16, layers=layers, heads=2, dropout=0.0)
+    encoder = FutureEncoder(5, 2, 3, L, embed=16, layers=layers, heads=2, dropout=0.0, token_mlp=token_mlp)
     obs, actions, obs_valid, action_valid = (x[:1] for x in _stream())
     base_mu, _ = encoder(obs, actions, obs_valid, action_valid)
     for step in range(S):

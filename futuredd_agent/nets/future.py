@@ -109,18 +109,23 @@ class FutureEncoder(nn.Module):
     sequence per row: the reference the banded pass is tested against.
 
     Past an episode's end tokens are padding, masked out of the attention; a
-    row with no valid future attends to its summary token alone.
+    row with no valid future attends to its summary token alone. Without
+    ``token_mlp`` the stream tokens stay their linear embeddings in every layer
+    (cheaper by about a third at the paper's size; a 1-layer encoder is the same
+    either way, as the last layer's tokens are read by no one).
     """
 
     def __init__(self, obs_dim: int, action_dim: int, latent_dim: int, future_length: int, embed: int = 64,
-                 layers: int = 2, heads: int = 4, dropout: float = 0.1, log_std_range=(-10.0, 2.0)):
+                 layers: int = 2, heads: int = 4, dropout: float = 0.1, log_std_range=(-10.0, 2.0),
+                 token_mlp: bool = True):
         super().__init__()
         self.future_length = future_length
         self.obs_embed = nn.Linear(obs_dim, embed)
         self.action_embed = nn.Linear(action_dim, embed)
         self.summary = nn.Parameter(torch.zeros(embed))
         nn.init.normal_(self.summary, std=0.02)
-        self.layers = nn.ModuleList(_ReadoutLayer(embed, heads, 2 * future_length + 1, dropout, i < layers - 1)
+        self.layers = nn.ModuleList(_ReadoutLayer(embed, heads, 2 * future_length + 1, dropout,
+                                                  token_mlp and i < layers - 1)
                                     for i in range(layers))
         self.norm = nn.LayerNorm(embed)
         self.head = _GaussianHead(embed, latent_dim, log_std_range)
