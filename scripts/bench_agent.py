@@ -140,6 +140,32 @@ def _print(result: dict) -> None:
                   f"{r['env_actions_per_s']:10.1f} {r['env_actions_per_s'] / ddpm[r['n_envs']]:7.1f}x")
 
 
+def markdown(results: list[dict]) -> str:
+    """The README's two tables: training (with the ratios) and planning (env-actions/s against DDPM-K)."""
+    lines = ["| preset | batch, H | FutureDD steps/s | DD steps/s | FutureDD / DD | encoder fwd+bwd: banded / per-row "
+             "(batch) | peak memory |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r['preset']} | {r['batch_size']}, {r['horizon']} | {r['futuredd_steps_per_s']:.2f} | "
+                     f"{r['dd_steps_per_s']:.2f} | **{r['futuredd_over_dd']:.2f}** | {r['encoder_banded_ms']:.0f} / "
+                     f"{r['encoder_per_row_ms']:.0f} ms ({r['encoder_batch']}): "
+                     f"{r['encoder_per_row_over_banded']:.1f}x | {r['peak_rss_gib']:.1f} GiB |")
+    for r in results:
+        if not r["planning"]:
+            continue
+        lines += ["", f"| {r['preset']} preset | sampler | steps | ms per predict, 1 env | env-actions/s, 10 envs | "
+                  "vs DDPM, 10 envs |", "|---|---|---|---|---|---|"]
+        for variant, rows in r["planning"].items():
+            by = {(x["sampler"], x["denoising_steps"], x["n_envs"]): x for x in rows}
+            ddpm = next(x for x in rows if x["sampler"] == "ddpm" and x["n_envs"] == 10)["env_actions_per_s"]
+            for sampler, steps, n_envs in by:
+                if n_envs != 1:
+                    continue
+                one, ten = by[(sampler, steps, 1)], by[(sampler, steps, 10)]
+                lines.append(f"| {variant} | {sampler} | {steps} | {one['ms_per_predict']:.1f} | "
+                             f"{ten['env_actions_per_s']:.0f} | {ten['env_actions_per_s'] / ddpm:.1f}x |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=type("Formatter", (argparse.RawDescriptionHelpFormatter,
@@ -151,7 +177,11 @@ def main(argv=None) -> None:
     parser.add_argument("--paper-planning", action="store_true",
                         help="also time the paper preset's planning (a DDPM action for 10 envs takes minutes here)")
     parser.add_argument("--out", default="runs/bench/agent.json")
+    parser.add_argument("--markdown", default=None, metavar="JSON", help="only print the tables of a saved run")
     args = parser.parse_args(argv)
+    if args.markdown:
+        print(markdown(json.loads(Path(args.markdown).read_text())["results"]))
+        return
     torch.set_num_threads(args.threads)
     results = []
     for preset in args.presets:
@@ -165,6 +195,7 @@ def main(argv=None) -> None:
     meta = {"machine": platform.processor() or platform.machine(), "threads": args.threads,
             "torch": torch.__version__, "configs": {p: make_config(p).to_dict() for p in args.presets}}
     out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
+    print("\n" + markdown(results))
     print(f"\nwrote {out}")
 
 
