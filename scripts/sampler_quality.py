@@ -101,7 +101,8 @@ def table(out: Path, speed: Path | None) -> str:
             if not values:
                 cells += ["–", "–", "–"]
                 continue
-            cells.append(f"{np.mean(values):.1f} ± {np.std(values):.1f} (n={len(values)})")
+            spread = np.std(values, ddof=1) if len(values) > 1 else 0.0
+            cells.append(f"{np.mean(values):.1f} ± {spread:.1f} (n={len(values)})")
             paired = len(base) == len(values)
             cells.append(f"{np.mean(values) - np.mean(base):+.1f}" if paired and base else "–")
             rate = rates.get((method, name))
