@@ -18,6 +18,16 @@ from benchmarking.runs import RunSpec
 KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2, "online": 3}
 
 
+def welch_p(values, baseline, alternative: str = "greater") -> float | None:
+    """One-sided Welch t-test of ``values`` against ``baseline`` (H1: its mean is greater, or ``"less"``);
+    None with fewer than 2 of either."""
+    if len(values) < 2 or len(baseline) < 2:
+        return None
+    from scipy.stats import ttest_ind
+
+    return float(ttest_ind(values, baseline, equal_var=False, alternative=alternative).pvalue)
+
+
 def load_results(results_dir: str | Path) -> list[dict]:
     records = []
     for path in sorted(Path(results_dir).rglob("*.json")):

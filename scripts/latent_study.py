@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarking.report import load_results
+from benchmarking.report import load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
@@ -78,15 +78,6 @@ def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
     with minari_root(datasets_root):
         data = load_masked(spec.dataset_id, spec.env_id)
     write_json(path, {"run_id": spec.run_id, "latent": latent_diagnostics(agent, data)})
-
-
-def welch_p(values: list[float], baseline: list[float]) -> float | None:
-    """One-sided Welch t-test, H1: mean(values) > mean(baseline)."""
-    if len(values) < 2 or len(baseline) < 2:
-        return None
-    from scipy.stats import ttest_ind
-
-    return float(ttest_ind(values, baseline, equal_var=False, alternative="greater").pvalue)
 
 
 def table(out: Path) -> str:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarking import evaluate
-from benchmarking.report import load_results
+from benchmarking.report import load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
@@ -90,7 +90,7 @@ def table(out: Path, speed: Path | None) -> str:
     methods = sorted({m for m, _ in scores})
     order = {sampler_name(s, k): i for i, (s, k) in enumerate(SAMPLERS) if k}
     names = sorted(dict.fromkeys(n for _, n in scores), key=lambda n: order.get(n, -1))
-    lines = ["| sampler | " + " | ".join(f"{m}: score | {m}: vs DDPM | {m}: env-actions/s (10 envs)"
+    lines = ["| sampler | " + " | ".join(f"{m}: score | {m}: vs DDPM (p, lower) | {m}: env-actions/s (10 envs)"
                                        for m in methods) + " |",
              "|---|" + "---|---|---|" * len(methods)]
     for name in names:
@@ -104,7 +104,9 @@ def table(out: Path, speed: Path | None) -> str:
             spread = np.std(values, ddof=1) if len(values) > 1 else 0.0
             cells.append(f"{np.mean(values):.1f} ± {spread:.1f} (n={len(values)})")
             paired = len(base) == len(values)
-            cells.append(f"{np.mean(values) - np.mean(base):+.1f}" if paired and base else "–")
+            p = welch_p(values, base, alternative="less") if paired and name != names[0] else None
+            change = f"{np.mean(values) - np.mean(base):+.1f}" if paired and base else "–"
+            cells.append(change + (f" (p={p:.2f})" if p is not None else ""))
             rate = rates.get((method, name))
             cells.append(f"{rate:.0f}" if rate else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")

@@ -208,7 +208,7 @@ def test_with_obs_inpainting_planning_never_calls_the_prior():
     assert actions.shape == (3, 3) and np.isfinite(actions).all()
 
 
-def _unet_calls(agent):
+def _unet_calls(agent, monkeypatch):
     calls = []
     forward = agent.ema.unet.forward
 
@@ -216,13 +216,13 @@ def _unet_calls(agent):
         calls.append(x.shape[0])
         return forward(x, *args)
 
-    agent.ema.unet.forward = spy
+    monkeypatch.setattr(agent.ema.unet, "forward", spy)  # undone even if the test fails: the agent is shared
     return calls
 
 
-def test_warm_start_plans_the_first_step_in_full_then_k_steps_from_the_previous_plan(trained):
+def test_warm_start_plans_the_first_step_in_full_then_k_steps_from_the_previous_plan(trained, monkeypatch):
     agent = trained
-    calls = _unet_calls(agent)
+    calls = _unet_calls(agent, monkeypatch)
     obs = np.zeros((2, agent.observation_space.shape[0]))
     _, state = agent.predict(obs, sampler="warm", sampling_steps=2)
     assert len(calls) == agent.config.ddim_steps  # warm_first="ddim"
@@ -234,7 +234,6 @@ def test_warm_start_plans_the_first_step_in_full_then_k_steps_from_the_previous_
     _, state3 = agent.predict(obs, state=state2, episode_start=[True, False], sampler="warm", sampling_steps=2)
     assert sorted(calls) == [2] * agent.config.ddim_steps + [2, 2]  # env 0 restarts in full, env 1 stays warm
     assert list(state3.calls) == [1, 3] and list(state3.lengths) == [1, 2]
-    del agent.ema.unet.forward
 
 
 def test_warm_start_follows_the_previous_plan(trained):
