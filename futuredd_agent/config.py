@@ -68,6 +68,12 @@ class FutureDDConfig:
     termination_penalty: float = -100.0
     # Inverse dynamics f(s_t, s_{t+1}).
     inverse_hidden: int = 256
+    # Beyond the paper (off in its preset). False: f sees the observations only, f(o_t, o_{t+1}), so it cannot read
+    # the action off an encoder z that planning will not have (the encoder's future holds a_{t+1}).
+    inverse_latent: bool = True
+    # k > 0: f also sees the k observations before o_t (zeros and a flag where the window or episode has none),
+    # f(o_{t-k..t}, o_{t+1}): what a POMDP's inverse dynamics lacks in two observations. Needs k < history.
+    inverse_history: int = 0
     # Losses: L_future + lambda_diff * L_diff + lambda_inv * L_inv.
     lambda_diff: float = 1.0
     lambda_inv: float = 1.0
@@ -111,6 +117,9 @@ class FutureDDConfig:
         if self.uses_latent and self.latent_inpaint == "obs" and (self.select_samples or self.prior_history_prob):
             problems.append("select_samples and prior_history_prob act on in-painted z: they need "
                             "latent_inpaint='full'")
+        if not 0 <= self.inverse_history < self.history:
+            problems.append(f"need 0 <= inverse_history < history ({self.history}): planning knows only the "
+                            f"history rows' past; got {self.inverse_history}")
         if not 0.0 <= self.condition_dropout < 1.0:
             problems.append(f"condition_dropout must be in [0, 1), not {self.condition_dropout}")
         if self.encoder_embed % self.encoder_heads:

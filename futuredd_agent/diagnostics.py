@@ -48,7 +48,7 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
 
     def inverse_mse(z: torch.Tensor) -> float:
         states = torch.cat([batch["obs"], z], dim=-1)
-        predicted = model.inverse(states[:, :-1], states[:, 1:])
+        predicted = model.inverse_actions(states, valid)
         return float(masked_mean((predicted - batch["actions"][:, :-1]) ** 2, pair_valid[..., None]))
 
     shuffled = mu_q[torch.randperm(b, generator=torch.Generator().manual_seed(seed))]

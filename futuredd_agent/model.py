@@ -35,7 +35,8 @@ class FutureDDModel(nn.Module):
             if config.select_samples:
                 self.return_head = ReturnHead(obs_dim, config.latent_dim, config.value_hidden)
         self.unet = TemporalUnet(self.state_dim, config.unet_dim, config.unet_mults)
-        self.inverse = InverseDynamics(self.state_dim, action_dim, config.inverse_hidden)
+        self.inverse = InverseDynamics(self.state_dim if config.inverse_latent else obs_dim, action_dim,
+                                       config.inverse_hidden, config.inverse_history * (obs_dim + 1))
         self.diffusion = GaussianDiffusion(config.diffusion_steps)
         # Which channels of a known (history) row are in-painted: all, or the observation's only.
         channels = torch.arange(self.state_dim) < (self.state_dim if config.inpaints_latent or not config.uses_latent
@@ -55,6 +56,23 @@ class FutureDDModel(nn.Module):
         """q(z_t | future) for every row of the batch's windows: (mu, log_std), each (B, H, latent_dim)."""
         return self.encoder(batch["stream_obs"], batch["stream_actions"], batch["stream_obs_valid"],
                             batch["stream_action_valid"])
+
+    def inverse_actions(self, states: torch.Tensor, past_valid: torch.Tensor) -> torch.Tensor:
+        """f on every pair of adjacent rows: (B, R, state_dim) rows -> (B, R-1, action_dim) actions a_0..a_{R-2}.
+
+        ``past_valid`` (B, R): which rows are real observations that may serve as a later row's past
+        (``inverse_history``); rows before the first have no past, and f is told so by a flag."""
+        cfg = self.config
+        seen = states if cfg.inverse_latent else states[..., : self.obs_dim]
+        context = None
+        if cfg.inverse_history:
+            obs, flags = states[..., : self.obs_dim], past_valid[..., None].to(states.dtype)
+            parts = []
+            for lag in range(1, cfg.inverse_history + 1):  # row t gets row t-lag, zeros before row 0
+                parts += [nn.functional.pad(obs * flags, (0, 0, lag, 0))[:, :-lag],
+                          nn.functional.pad(flags, (0, 0, lag, 0))[:, :-lag]]
+            context = torch.cat(parts, dim=-1)[:, :-1]
+        return self.inverse(seen[:, :-1], seen[:, 1:], context)
 
     # ----------------------------------------------------------------- training
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -99,7 +117,7 @@ class FutureDDModel(nn.Module):
         eps = self.unet(x_k, k, batch["returns"], use_returns)
         diffusion_loss = masked_mean((eps - noise) ** 2, self.diffusion_targets(row_valid))
 
-        predicted = self.inverse(states[:, :-1], states[:, 1:])
+        predicted = self.inverse_actions(states, row_valid)
         pair_valid = batch["action_valid"][:, :-1] & row_valid[:, 1:]
         inverse_loss = masked_mean((predicted - batch["actions"][:, :-1]) ** 2, pair_valid[..., None])
 
@@ -162,7 +180,13 @@ class FutureDDModel(nn.Module):
         with conv_backend_for(2 * n * cfg.horizon, device):
             x0 = self._sample(denoise, shape, inpaint, clip, draw, sampler, steps, previous)
         rows = torch.arange(n, device=device)
-        return self.inverse(x0[rows, lengths - 1], x0[rows, lengths]), x0
+        if not cfg.inverse_history:
+            pair = torch.stack([x0[rows, lengths - 1], x0[rows, lengths]], dim=1)
+            return self.inverse_actions(pair, pair.new_ones(n, 2, dtype=torch.bool))[:, 0], x0
+        # f on rows 0..len of x_0: the history rows hold the in-painted observations, so row len-1's past is the
+        # env's real past. Only row len-1's action is kept.
+        actions = self.inverse_actions(x0[:, : cfg.history + 1], known[:, : cfg.history + 1, 0])
+        return actions[rows, lengths - 1], x0
 
     def _sample(self, denoise, shape, inpaint, clip, draw, sampler, steps, previous):
         cfg, diffusion = self.config, self.diffusion

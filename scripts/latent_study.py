@@ -46,6 +46,13 @@ CONFIGS: dict[str, tuple[str, str]] = {
     "fdd_freebits": ("futuredd", "free_bits=0.1"),
     "fdd_obs_freebits": ("futuredd", "latent_inpaint=obs,free_bits=0.1"),
     "fdd_deep_prior_b001": ("futuredd", "prior_layers=3,beta=0.01"),
+    # The inverse dynamics without z: it cannot read the action off an encoder z that planning lacks.
+    "fdd_noinvz_b001": ("futuredd", "inverse_latent=false,beta=0.01"),
+    "fdd_obs_noinvz_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,beta=0.01"),
+    # History-conditioned inverse dynamics f(o_{t-3..t}, o_{t+1}): for both methods, as it is not about z.
+    "dd_invhist": ("dd", "inverse_history=3"),
+    "fdd_obs_noinvz_invhist_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,inverse_history=3,"
+                                                "beta=0.01"),
 }
 BASELINE = "dd"
 

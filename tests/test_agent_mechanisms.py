@@ -165,6 +165,67 @@ def test_a_deeper_prior_has_more_hidden_layers():
     assert len(FutureDDModel(5, 2, make_config("cpu", prior_layers=3)).prior.embed) == 6
 
 
+def test_without_inverse_latent_the_inverse_dynamics_ignores_z_and_puts_no_gradient_into_the_encoder():
+    model, batch = _model_and_batch(beta=0.0, lambda_diff=0.0, inverse_latent=False)
+    states = torch.randn(2, model.config.horizon, model.state_dim)
+    shifted = states.clone()
+    shifted[..., model.obs_dim:] += 3.0
+    valid = torch.ones(2, model.config.horizon, dtype=torch.bool)
+    torch.testing.assert_close(model.inverse_actions(shifted, valid), model.inverse_actions(states, valid))
+    assert _encoder_grad(model, batch) == 0
+    model, batch = _model_and_batch(beta=0.0, lambda_diff=0.0)  # the paper's f(s_t, s_{t+1}) reads z
+    assert _encoder_grad(model, batch) > 0
+
+
+@pytest.mark.parametrize("latent_dim", [0, 3])
+def test_inverse_history_sees_exactly_the_k_observations_before_row_t(latent_dim):
+    torch.manual_seed(0)
+    k, h = 2, 8
+    model = FutureDDModel(5, 2, make_config("cpu", **{**TINY, "history": 4, "horizon": h},
+                                            latent_dim=latent_dim, inverse_history=k))
+    states = torch.randn(1, h, model.state_dim)
+    valid = torch.ones(1, h, dtype=torch.bool)
+    base = model.inverse_actions(states, valid)
+    assert base.shape == (1, h - 1, 2)
+    for row in range(h):
+        moved = states.clone()
+        moved[0, row, :5] += 3.0
+        changed = (model.inverse_actions(moved, valid) - base).abs().amax(-1)[0] > 1e-6
+        assert torch.equal(changed, torch.tensor([t - k <= row <= t + 1 for t in range(h - 1)])), row
+    # A row that is not a real observation is no row's past: its values never reach f.
+    past_invalid = valid.clone()
+    past_invalid[0, 1] = False
+    moved = states.clone()
+    moved[0, 1, :5] += 3.0
+    reached = model.inverse_actions(moved, past_invalid) - model.inverse_actions(states, past_invalid)
+    assert reached[0, 2:].abs().max() == 0 and reached[0, :2].abs().max() > 0  # still a pair's own row
+
+
+def test_planning_gives_inverse_history_the_envs_own_past_observations():
+    torch.manual_seed(0)
+    cfg = make_config("cpu", **{**TINY, "history": 3, "horizon": 8}, inverse_history=2, inverse_latent=False)
+    model = FutureDDModel(5, 2, cfg).eval()
+    history = torch.randn(2, 3, model.state_dim)
+    lengths = torch.tensor([1, 3])
+    g = torch.Generator().manual_seed(0)
+    actions, x0 = model.plan(history, lengths, 0.5, 1.2, lambda shape: torch.randn(shape, generator=g), "ddim", 2)
+    torch.testing.assert_close(x0[1, :3, :5], history[1, :, :5])  # the history rows are the env's observations
+    with torch.no_grad():
+        for env, length in enumerate(lengths.tolist()):
+            context = []
+            for lag in (1, 2):
+                row = length - 1 - lag
+                past = history[env, row, :5] if row >= 0 else torch.zeros(5)
+                context += [past, torch.tensor([float(row >= 0)])]
+            expected = model.inverse(x0[env, length - 1, :5], x0[env, length, :5], torch.cat(context))
+            torch.testing.assert_close(actions[env], expected)
+
+
+def test_inverse_history_beyond_the_planning_history_is_a_clear_error():
+    with pytest.raises(ValueError, match="inverse_history < history"):
+        make_config("cpu", history=4, inverse_history=4)
+
+
 # ---------------------------------------------------------------------------- planning
 @pytest.fixture(scope="module")
 def trained():
