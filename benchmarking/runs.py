@@ -86,6 +86,12 @@ class RunSpec:
         method = f"{self.method}[{self.config}]" if self.config else self.method
         return f"{self.task.lower()}-{self.kind}-{self.mask}/{method}/seed{self.seed}"
 
+    @property
+    def episode_seed(self) -> int:
+        """The first evaluation episode's reset seed (episode i: + i). It depends on the training seed only, so
+        every method meets the same episodes."""
+        return 1000 * (self.seed + 1)
+
     def result_path(self, results_dir: str | Path) -> Path:
         return Path(results_dir) / f"{self.run_id}.json"
 
@@ -140,8 +146,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     trained = time.perf_counter()
     if model_dir is not None:
         model.save(model_dir)
-    # Evaluation seeds depend on the training seed only, so every method meets the same episodes.
-    result = evaluate(model, spec.env_id, spec.eval_episodes, seed=1000 * (spec.seed + 1), ref_scores=data,
+    result = evaluate(model, spec.env_id, spec.eval_episodes, seed=spec.episode_seed, ref_scores=data,
                       max_episode_steps=spec.max_episode_steps,
                       progress=(lambda d, t: say("evaluate", d, t)) if say else False)
     end = time.perf_counter()

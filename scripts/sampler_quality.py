@@ -59,7 +59,7 @@ def evaluate_samplers(spec: RunSpec, out: Path, agents: Path, datasets_root) -> 
                 data = load_masked(spec.dataset_id, spec.env_id)
         agent.sampler, agent.sampling_steps = sampler, steps
         start = time.perf_counter()
-        result = evaluate(agent, spec.env_id, spec.eval_episodes, seed=1000 * (spec.seed + 1), ref_scores=data,
+        result = evaluate(agent, spec.env_id, spec.eval_episodes, seed=spec.episode_seed, ref_scores=data,
                           progress=False)
         seconds = time.perf_counter() - start
         write_json(path, {"run_id": spec.run_id, "sampler": sampler, "sampling_steps": steps,

@@ -1,0 +1,61 @@
+"""scripts/tune_guidance.py: validation episodes apart from the test episodes, the best setting per configuration,
+and re-evaluation that, at the untuned setting, reproduces the benchmark's own evaluation."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+
+import tune_guidance  # noqa: E402
+
+from benchmarking.runs import RunSpec, finished  # noqa: E402
+from benchmarking.sweep import run_sweep  # noqa: E402
+from futuredd_agent import FutureDD  # noqa: E402
+
+TINY_DD = ("horizon=8,history=2,unet_dim=8,diffusion_steps=5,ddim_steps=2,inverse_hidden=32,batch_size=8,"
+           "ema_start=4,ema_every=2,checkpoint_every=5")
+
+
+@pytest.fixture(scope="module")
+def trained_runs(tiny_hopper, tmp_path_factory):
+    _, _, root = tiny_hopper
+    base = tmp_path_factory.mktemp("tuning")
+    specs = [RunSpec("dd", "Hopper", "medium", "D2", seed, steps=3, eval_episodes=2, max_episode_steps=20,
+                     config=TINY_DD) for seed in (0, 1)]
+    agents = base / "agents"
+    outcome = run_sweep(specs, base / "results", root, workers=1, progress=False,
+                        model_dirs={s.run_id: agents / s.run_id for s in specs})
+    assert not outcome.failed, outcome.failed
+    return specs, base, agents, root
+
+
+def test_tuning_plays_validation_episodes_at_each_setting(trained_runs):
+    specs, base, agents, root = trained_runs
+    spec = specs[1]
+    tune_guidance.tune_one(spec, agents, base / "tuning", 3.0, 0.5, 2, root)
+    record = json.loads((base / "tuning" / spec.run_id / "w3_t0.5.json").read_text())
+    assert record["episode_seed"] == tune_guidance.VALIDATION_SEED + spec.episode_seed
+    assert record["episode_seed"] > specs[-1].episode_seed + 1000  # far from every run's test episodes
+    saved = FutureDD.load(agents / spec.run_id)
+    assert record["target_return"] == pytest.approx(0.5 * saved.target_return)
+    assert record["guidance_weight"] == 3.0 and len(record["scores"]["returns"]) == 2
+
+
+def test_the_best_setting_has_the_highest_mean_and_needs_every_point_complete():
+    table = {("hopper-medium (D2)", "dd"): {(1.2, 1.0): [10.0, 20.0], (2.0, 1.0): [30.0, 1.0], (2.0, 0.8): [5, 5]},
+             ("hopper-medium (D2)", "futuredd"): {(1.2, 1.0): [10.0, 20.0], (2.0, 1.0): [30.0]}}
+    assert tune_guidance.best_points(table) == {("hopper-medium (D2)", "dd"): (2.0, 1.0)}
+
+
+def test_re_evaluation_at_the_untuned_setting_reproduces_the_benchmarks_evaluation(trained_runs, tmp_path):
+    specs, base, agents, root = trained_runs
+    record = json.loads(specs[0].result_path(base / "results").read_text())
+    default = (FutureDD.load(agents / specs[0].run_id).guidance_weight, 1.0)
+    tune_guidance.apply_one(record, agents, tmp_path, default, [1], root)
+    assert finished(specs[0], tmp_path)  # the same spec, so the study's report tabulates it
+    applied = json.loads(specs[0].result_path(tmp_path).read_text())
+    assert applied["scores"]["returns"] == record["scores"]["returns"]
+    assert applied["tuning"]["guidance_weight"] == default[0] and applied["tuning"]["chosen_on_seeds"] == [1]
