@@ -88,8 +88,10 @@ def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, see
     """Complete episodes, in the order they started, with at least ``steps`` steps in all.
 
     A new episode starts only while the finished and running episodes hold fewer
-    than ``steps`` steps; the episodes running then are played to their end, so
-    the total overshoots ``steps`` by less than ``num_envs`` episodes. Sub-envs
+    than ``steps`` steps, and while fewer episodes run than the steps left could
+    hold at full length (``ceil(left / max_episode_steps)``); the episodes running
+    then are played to their end. So the total is at least ``steps`` and overshoots
+    it by less than one full-length episode, however many sub-envs there are. Sub-envs
     that are not needed any more keep stepping (a vector env steps all of them)
     and their data is dropped. ``progress`` is a bar, or a function given each step's count of new steps.
     """
@@ -107,11 +109,18 @@ def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, see
     term_buf = np.zeros((n, horizon), dtype=bool)
     trunc_buf = np.zeros((n, horizon), dtype=bool)
     t = np.zeros(n, dtype=np.int64)  # steps so far in each sub-env's running episode
-    slot_seed = [next(seeds) for _ in range(n)]
-    slot_order = list(range(n))  # start order of each sub-env's episode (for sorting)
-    active = np.ones(n, dtype=bool)  # the running episode will be kept
-    started = n
     done_steps = 0
+
+    def may_start(others_active: np.ndarray) -> bool:
+        left = steps - done_steps - int(t[others_active].sum())
+        return left > 0 and int(others_active.sum()) < -(-left // horizon)
+
+    active = np.zeros(n, dtype=bool)  # the running episode will be kept
+    for i in range(n):
+        active[i] = may_start(active)
+    started = int(active.sum())
+    slot_seed: list[int | None] = [next(seeds) if on else None for on in active]
+    slot_order = list(range(n))  # start order of each sub-env's episode (for sorting)
     finished: list[tuple[int, Episode]] = []
     rows = np.arange(n)
 
@@ -145,8 +154,8 @@ def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, see
                     truncations=trunc_buf[i, :k].copy())))
                 done_steps += k
             t[i] = 0
-            running = int(t[active].sum())
-            active[i] = done_steps + running < steps
+            active[i] = False
+            active[i] = may_start(active)
             if active[i]:
                 slot_seed[i], slot_order[i] = next(seeds), started
                 reset_seeds[i] = slot_seed[i]

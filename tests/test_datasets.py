@@ -1,5 +1,6 @@
 """Dataset collection (offline_data.collect / rollout / minari_write) and masked loading (offline_data.loading)."""
 
+import itertools
 import os
 import signal
 import subprocess
@@ -27,7 +28,7 @@ from offline_data.collect import (
 from offline_data.loading import load_masked
 from offline_data.minari_write import PARTIAL_DIR, write_dataset
 from offline_data.references import D4RL_REF_SCORES, reference_scores
-from offline_data.rollout import RandomPolicy, collect_episodes, episode_seeds
+from offline_data.rollout import RandomPolicy, collect_episodes, episode_seeds, make_vector_env
 
 TASK = "Hopper"
 ENV_ID = source_env_id(TASK)
@@ -182,13 +183,28 @@ def test_timeouts_are_truncations_and_budget_holds():
     episodes = collect_episodes(envs, RandomPolicy(envs.single_action_space, 0), 40, episode_seeds(0), False)
     envs.close()
     total = sum(ep.steps for ep in episodes)
-    assert 40 <= total < 40 + 3 * 6
+    assert 40 <= total < 40 + 6  # less than one full-length episode over, whatever the number of sub-envs
     timed_out = [ep for ep in episodes if ep.truncations[-1]]
     assert len(timed_out) >= 3 and all(ep.steps == 6 and not ep.terminations.any() for ep in timed_out)
     for ep in episodes:
         assert ep.observations.shape == (ep.steps + 1, 11) and ep.steps <= 6
         assert ep.terminations[-1] or ep.truncations[-1]
         assert not ep.terminations[:-1].any() and not ep.truncations[:-1].any()
+
+
+@pytest.mark.parametrize("num_envs", [1, 4, 16])
+def test_fixed_length_episodes_fill_exactly_a_budget_of_whole_episodes(num_envs):
+    """HalfCheetah's episodes all run to the time limit: 16 sub-envs used to start 16 of them on a 10-episode
+    budget, 60% over. Now no more episodes start than the steps left can hold."""
+    envs = make_vector_env("Pendulum-v1", num_envs, max_episode_steps=20)
+    episodes = collect_episodes(envs, RandomPolicy(envs.single_action_space, 0), 200, episode_seeds(0), False)
+    envs.close()
+    assert [ep.steps for ep in episodes] == [20] * 10
+    assert [ep.seed for ep in episodes] == list(itertools.islice(episode_seeds(0), 10))  # the stream, in order
+    envs = make_vector_env("Pendulum-v1", num_envs, max_episode_steps=20)
+    assert sum(ep.steps for ep in collect_episodes(envs, RandomPolicy(envs.single_action_space, 0), 210,
+                                                   episode_seeds(0), False)) == 220
+    envs.close()
 
 
 @needs_checkpoint
