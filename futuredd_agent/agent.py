@@ -334,16 +334,19 @@ class FutureDD:
             "versions": versions(),
         }
 
-    def _weights(self) -> dict[str, torch.Tensor]:
-        return {**{f"model.{k}": v for k, v in self.model.state_dict().items()},
-                **{f"ema.{k}": v for k, v in self.ema.state_dict().items()}}
+    def _weights(self, inference_only: bool = False) -> dict[str, torch.Tensor]:
+        ema = {f"ema.{k}": v for k, v in self.ema.state_dict().items()}
+        return ema if inference_only else {**{f"model.{k}": v for k, v in self.model.state_dict().items()}, **ema}
 
-    def save(self, path: str | Path) -> None:
-        """A directory with weights.safetensors and agent.json, written atomically."""
+    def save(self, path: str | Path, inference_only: bool = False) -> None:
+        """A directory with weights.safetensors and agent.json, written atomically. ``inference_only`` keeps the
+        planning (EMA) weights alone, half the size: what a shipped agent needs. Loaded, such an agent plans as
+        the full one; training it further starts from the EMA weights."""
         with atomic_path(path) as tmp:
             tmp.mkdir()
-            write_tensors(tmp / WEIGHTS, self._weights())
-            (tmp / AGENT_JSON).write_text(json.dumps(self._agent_json(), indent=2))
+            write_tensors(tmp / WEIGHTS, self._weights(inference_only))
+            (tmp / AGENT_JSON).write_text(json.dumps({**self._agent_json(), "inference_only": inference_only},
+                                                     indent=2))
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None) -> FutureDD:
@@ -377,7 +380,7 @@ class FutureDD:
         agent = cls(observation_space, action_space, config=config, variant=meta["variant"], seed=meta["seed"],
                     device=device, mask=mask)
         tensors = read_tensors(path / WEIGHTS)
-        load_state_strict(agent.model, tensors, "model.", path / WEIGHTS)
+        load_state_strict(agent.model, tensors, "ema." if meta.get("inference_only") else "model.", path / WEIGHTS)
         load_state_strict(agent.ema, tensors, "ema.", path / WEIGHTS)
         if meta["obs_normalizer"] is not None:
             agent.obs_normalizer = Normalizer.from_dict(meta["obs_normalizer"])

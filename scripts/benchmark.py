@@ -46,6 +46,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=2, help="runs at once (local processes or Ray CPUs)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
+    parser.add_argument("--save-agents", default=None,
+                        help="keep every run's trained agent under this folder, as <folder>/<run id>; "
+                             "scripts/export_pretrained.py ships the best ones")
     parser.add_argument("--report-only", action="store_true", help="only render the table and plot")
     parser.add_argument("--no-progress", action="store_true")
     return parser.parse_args(argv)
@@ -101,8 +104,10 @@ def main(argv=None) -> int:
         if args.collect_missing:
             collect_missing(specs, args.root)
         start = time.perf_counter()
+        model_dirs = {s.run_id: Path(args.save_agents) / s.run_id for s in specs} if args.save_agents else None
         outcome = run_sweep(specs, out, args.root, backend=args.backend, workers=args.workers,
-                            torch_threads=args.threads, ray_address=args.ray_address, progress=not args.no_progress)
+                            torch_threads=args.threads, ray_address=args.ray_address, progress=not args.no_progress,
+                            model_dirs=model_dirs)
         print(f"{len(outcome.completed)} runs done, {len(outcome.skipped)} skipped (already done), "
               f"{len(outcome.failed)} failed, in {time.perf_counter() - start:.0f} s")
         if outcome.failed:

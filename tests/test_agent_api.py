@@ -121,9 +121,12 @@ def test_guidance_return_and_sampler_change_the_planned_action(trained, override
     assert not torch.allclose(base, plan(**{**args, **override}))
 
 
-def test_save_load_round_trip_gives_identical_actions(trained, tmp_path):
+@pytest.mark.parametrize("inference_only", [False, True])
+def test_save_load_round_trip_gives_identical_actions(trained, tmp_path, inference_only):
     env = gym.make("pomdp_envs/Hopper-D2-v0")
-    trained.save(tmp_path / "agent")
+    trained.save(tmp_path / "agent", inference_only=inference_only)
+    names = set(load_file(tmp_path / "agent" / "weights.safetensors"))
+    assert all(n.startswith("ema.") for n in names) == inference_only and any(n.startswith("ema.") for n in names)
     loaded = FutureDD.load(tmp_path / "agent", env=env)
     meta = json.loads((tmp_path / "agent" / AGENT_JSON).read_text())
     assert meta["mask"]["spec"] == "D2" and meta["returns_scale"] == trained.config.returns_scale

@@ -1,0 +1,85 @@
+"""Ship the best seed's agent of each (dataset, method) cell, inference weights only, under ``pretrained/``.
+
+    python scripts/benchmark.py ... --out results/figure2 --save-agents runs/figure2/agents
+    python scripts/export_pretrained.py --results results/figure2 --agents runs/figure2/agents \\
+        --kinds medium-expert --methods futuredd dd --out pretrained
+    python scripts/enjoy.py pretrained/hopper-medium-expert-D2-futuredd --episodes 3
+
+Each export is a saved FutureDD agent with the planning (EMA) weights alone
+(``FutureDD.save(..., inference_only=True)``: safetensors and JSON), so
+``FutureDD.load`` and ``scripts/enjoy.py`` take it as they take any agent.
+``index.json`` (and ``README.md``) say which run each came from: its seed,
+score, the other seeds' scores, and the commit that trained it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from benchmarking.report import load_results
+from benchmarking.runs import DIFFUSION_METHODS
+from offline_data.safe_io import write_json
+from pomdp_envs.cli import HelpFormatter
+
+
+def best_runs(records: list[dict], kinds, methods) -> dict[str, tuple[dict, list[float]]]:
+    """Export name -> (the best seed's record, every seed's score) of each (task, kind, mask, method) cell; ties go
+    to the lower seed."""
+    cells: dict[str, list[dict]] = {}
+    for record in records:
+        spec = record["spec"]
+        if spec["kind"] in kinds and spec["method"] in methods and not spec.get("config"):
+            name = f"{spec['task'].lower()}-{spec['kind']}-{spec['mask']}-{spec['method']}"
+            cells.setdefault(name, []).append(record)
+    return {name: (max(runs, key=lambda r: (r["scores"]["mean_normalized"], -r["spec"]["seed"])),
+                   [r["scores"]["mean_normalized"] for r in sorted(runs, key=lambda r: r["spec"]["seed"])])
+            for name, runs in sorted(cells.items())}
+
+
+def export(records: list[dict], agents: Path, out: Path, kinds, methods) -> list[dict]:
+    from futuredd_agent import FutureDD
+
+    index = []
+    for name, (record, scores) in best_runs(records, kinds, methods).items():
+        source = agents / record["run_id"]
+        if not source.is_dir():
+            raise FileNotFoundError(f"{source} holds no saved agent for {record['run_id']}: rerun the benchmark "
+                                    f"with --save-agents {agents}")
+        FutureDD.load(source).save(out / name, inference_only=True)
+        index.append({"name": name, "run_id": record["run_id"], "seed": record["spec"]["seed"],
+                      "gradient_steps": record["spec"]["steps"], "env_id": f"pomdp_envs/{record['spec']['task']}-"
+                                                                          f"{record['spec']['mask']}-v0",
+                      "mean_normalized": record["scores"]["mean_normalized"], "seed_scores": scores,
+                      "git_commit": record.get("git_commit")})
+    write_json(out / "index.json", index)
+    lines = ["# Pretrained agents", "", "The best seed of each cell, planning (EMA) weights only. Play one with "
+             "`python scripts/enjoy.py pretrained/<name>`.", "",
+             "| name | env | gradient steps | seed | normalized score | all seeds (mean ± std) | commit |",
+             "|---|---|---|---|---|---|---|"]
+    for item in index:
+        s = item["seed_scores"]
+        lines.append(f"| {item['name']} | {item['env_id']} | {item['gradient_steps']} | {item['seed']} | "
+                     f"{item['mean_normalized']:.1f} | {np.mean(s):.1f} ± {np.std(s, ddof=1) if len(s) > 1 else 0:.1f}"
+                     f" (n={len(s)}) | {item['git_commit']} |")
+    (out / "README.md").write_text("\n".join(lines) + "\n")
+    return index
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    parser.add_argument("--results", required=True, help="the benchmark's results folder")
+    parser.add_argument("--agents", required=True, help="the benchmark's --save-agents folder")
+    parser.add_argument("--kinds", nargs="+", default=["medium-expert"])
+    parser.add_argument("--methods", nargs="+", default=["futuredd", "dd"], choices=list(DIFFUSION_METHODS))
+    parser.add_argument("--out", default="pretrained")
+    args = parser.parse_args(argv)
+    index = export(load_results(args.results), Path(args.agents), Path(args.out), args.kinds, args.methods)
+    print(json.dumps(index, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,42 @@
+"""The benchmark keeps its agents (--save-agents); export_pretrained ships each cell's best seed with inference
+weights only, which FutureDD.load and enjoy.py take."""
+
+import json
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from safetensors.torch import load_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+
+import benchmark  # noqa: E402
+import enjoy  # noqa: E402
+import export_pretrained  # noqa: E402
+
+from futuredd_agent import FutureDD  # noqa: E402
+
+
+def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hopper, tmp_path, capsys):
+    _, env_id, root = tiny_hopper
+    results, agents, out = tmp_path / "results", tmp_path / "agents", tmp_path / "pretrained"
+    assert benchmark.main(["--methods", "dd", "--tasks", "Hopper", "--kinds", "medium", "--seeds", "0", "1",
+                           "--steps", "3", "--episodes", "2", "--out", str(results), "--root", str(root),
+                           "--save-agents", str(agents), "--workers", "1", "--no-progress"]) == 0
+    records = {r["spec"]["seed"]: r for r in benchmark.load_results(results)}
+    assert all((agents / r["run_id"] / "agent.json").exists() for r in records.values())
+
+    index = export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"])
+    best = max(records, key=lambda s: (records[s]["scores"]["mean_normalized"], -s))
+    assert [item["name"] for item in index] == ["hopper-medium-D2-dd"] and index[0]["seed"] == best
+    assert json.loads((out / "index.json").read_text()) == index
+    shipped = out / "hopper-medium-D2-dd"
+    assert all(name.startswith("ema.") for name in load_file(shipped / "weights.safetensors"))
+
+    env = gym.make(env_id)
+    source, loaded = FutureDD.load(agents / records[best]["run_id"]), FutureDD.load(shipped, env=env)
+    obs = np.stack([env.reset(seed=s)[0] for s in range(2)])
+    assert np.array_equal(source.predict(obs)[0], loaded.predict(obs)[0])
+    assert enjoy.main([str(shipped), "--max-steps", "3"]) == 0
+    assert "return" in capsys.readouterr().out
