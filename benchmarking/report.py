@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarking.methods import METHODS
-from benchmarking.runs import RunSpec
+from benchmarking.runs import ONLINE, RunSpec
 
 #: The paper's row order within an env.
 KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2, "online": 3}
@@ -54,12 +54,23 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
     return sorted(row_keys, key=row_keys.get), methods, cells
 
 
+#: The comparison the table marks: FutureDD's cell gets a dagger where it beats DD's with p < SIGNIFICANCE.
+MARKED = ("futuredd", "dd")
+SIGNIFICANCE = 0.05
+
+
+def _cell(scores: list[float]) -> str:
+    # One seed has no spread to show: "± 0.0" would read as a measured std.
+    return f"{np.mean(scores):.1f} ± {np.std(scores, ddof=1):.1f}" if len(scores) > 1 else f"{scores[0]:.1f} (n=1)"
+
+
 def markdown_table(records: list[dict]) -> str:
     rows, methods, cells = score_cells(records)
     if not rows:
         raise ValueError("no results to tabulate")
     header = "| dataset | " + " | ".join(METHODS[m].label for m in methods) + " |"
     lines = [header, "|---|" + "---|" * len(methods)]
+    marked = False
     for row in rows:
         means = {m: float(np.mean(cells[(row, m)])) for m in methods if cells.get((row, m))}
         best = max(means.values())
@@ -69,16 +80,55 @@ def markdown_table(records: list[dict]) -> str:
             if not scores:
                 out.append("–")
                 continue
-            # One seed has no spread to show: "± 0.0" would read as a measured std.
-            text = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}" if len(scores) > 1 else f"{scores[0]:.1f} (n=1)"
-            out.append(f"**{text}**" if means[m] == best else text)
+            text = f"**{_cell(scores)}**" if means[m] == best else _cell(scores)
+            if m == MARKED[0]:
+                p = welch_p(scores, cells.get((row, MARKED[1]), []))
+                if p is not None and p < SIGNIFICANCE:
+                    text, marked = f"{text} †", True
+            out.append(text)
         lines.append(f"| {row} | " + " | ".join(out) + " |")
     counts = sorted({len(v) for v in cells.values()})
     seeds = "/".join(str(c) for c in counts) + (" seed" if counts == [1] else " seeds")
     lines.append("")
     single = " (n=1: a single seed, no std)" if 1 in counts else ""
-    lines.append(f"Normalized score (D4RL, x100): mean ± std over {seeds}{single} of each seed's mean over its "
-                 f"evaluation episodes; the best of each row in bold.")
+    dagger = (f" †: {METHODS[MARKED[0]].label} above {METHODS[MARKED[1]].label}, one-sided Welch t-test "
+              f"p < {SIGNIFICANCE}." if marked else "")
+    lines.append(f"Normalized score (D4RL, x100): mean ± std (ddof=1) over {seeds}{single} of each seed's mean over "
+                 f"its evaluation episodes; the best of each row in bold.{dagger}")
+    return "\n".join(lines)
+
+
+def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", reference: str = "dd") -> str:
+    """The POMDP gap per dataset: ``reference`` on the full state minus ``reference`` under the ``partial`` mask,
+    and the share of it each method closes under the mask, (method - reference) / gap."""
+    _, methods, cells = score_cells(records)
+    by_dataset: dict[str, dict[str, str]] = {}
+    for record in records:
+        spec = RunSpec(**record["spec"])
+        if spec.kind != ONLINE:
+            by_dataset.setdefault(f"{spec.task.lower()}-{spec.kind}", {})[spec.mask] = spec.row
+    others = [m for m in methods if m != reference]
+    lines = [f"| dataset | {METHODS[reference].label} on {full} | {METHODS[reference].label} on {partial} | gap | "
+             + " | ".join(f"share closed: {METHODS[m].label}" for m in others) + " |",
+             "|---|---|---|---|" + "---|" * len(others)]
+    for dataset, rows in by_dataset.items():
+        full_scores = cells.get((rows.get(full), reference))
+        partial_scores = cells.get((rows.get(partial), reference))
+        if not full_scores or not partial_scores:
+            continue
+        gap = float(np.mean(full_scores) - np.mean(partial_scores))
+        shares = []
+        for m in others:
+            scores = cells.get((rows[partial], m))
+            shares.append("–" if not scores or gap == 0 else
+                          f"{100 * (np.mean(scores) - np.mean(partial_scores)) / gap:.0f}%")
+        lines.append(f"| {dataset} | {_cell(full_scores)} | {_cell(partial_scores)} | {gap:.1f} | "
+                     + " | ".join(shares) + " |")
+    if len(lines) == 2:
+        raise ValueError(f"no dataset has {METHODS[reference].label} results under both {full} and {partial}")
+    lines += ["", f"Gap: the mean normalized score of {METHODS[reference].label} on the full state ({full}) minus "
+              f"under {partial}. Share closed: (method − {METHODS[reference].label}) / gap, both under {partial}; "
+              "negative where the method scores below it."]
     return "\n".join(lines)
 
 
@@ -94,7 +144,7 @@ def bar_chart(records: list[dict], path: str | Path, title: str = "") -> Path:
     fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(rows) + 2), 4))
     for i, m in enumerate(methods):
         means = [np.mean(cells[(r, m)]) if cells.get((r, m)) else np.nan for r in rows]
-        stds = [np.std(cells[(r, m)]) if cells.get((r, m)) else 0.0 for r in rows]
+        stds = [np.std(cells[(r, m)], ddof=1) if len(cells.get((r, m), [])) > 1 else 0.0 for r in rows]
         ax.bar(x + (i - (len(methods) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=METHODS[m].label)
     ax.set_xticks(x, rows)
     ax.set_ylabel("normalized score")

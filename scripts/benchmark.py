@@ -6,8 +6,9 @@
     python scripts/benchmark.py ... --backend ray --ray-address auto   # on a Ray cluster
 
 Finished runs (their JSON exists) are skipped, so an interrupted sweep resumes
-when rerun with the same arguments. The table (table.md) and the bar chart
-(scores.png) are rendered from every result under --out. Datasets are read from
+when rerun with the same arguments. The table (table.md: the scores, and the
+POMDP gap where DD also ran on mask F) and one bar chart per task
+(scores_<task>.png) are rendered from every result under --out. Datasets are read from
 --root ($MINARI_DATASETS_PATH by default); --collect-missing collects absent ones
 first with scripts/collect_datasets.py's defaults.
 """
@@ -15,12 +16,13 @@ first with scripts/collect_datasets.py's defaults.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
 
 from benchmarking.methods import METHODS
-from benchmarking.report import bar_chart, load_results, markdown_table
+from benchmarking.report import bar_chart, load_results, markdown_table, pomdp_gap_table
 from benchmarking.runs import ONLINE, RunSpec
 from benchmarking.sweep import BACKENDS, run_sweep
 from offline_data.collect import KINDS
@@ -89,11 +91,16 @@ def collect_missing(specs: list[RunSpec], root) -> None:
 
 
 def render(out: Path) -> str:
+    """table.md: the scores, then the POMDP gap where DD ran on the full state (mask F) too; one plot per task."""
     records = load_results(out)
-    table = markdown_table(records)
-    (out / "table.md").write_text(table + "\n")
-    plot = bar_chart(records, out / "scores.png")
-    return f"{table}\n\ntable: {out / 'table.md'}\nplot: {plot}"
+    parts = [markdown_table(records)]
+    with contextlib.suppress(ValueError):  # no DD on F yet: no gap to show
+        parts.append(pomdp_gap_table(records))
+    (out / "table.md").write_text("\n\n".join(parts) + "\n")
+    tasks = sorted({r["spec"]["task"] for r in records})
+    plots = [bar_chart([r for r in records if r["spec"]["task"] == task], out / f"scores_{task.lower()}.png",
+                       title=task) for task in tasks]
+    return "\n\n".join(parts) + f"\n\ntable: {out / 'table.md'}\nplots: " + ", ".join(map(str, plots))
 
 
 def main(argv=None) -> int:

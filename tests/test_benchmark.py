@@ -112,7 +112,7 @@ def test_table_bolds_the_best_mean_and_reports_mean_and_std_over_seeds():
     records = [record("dd", 0, 10.0), record("dd", 1, 20.0), record("futuredd", 0, 30.0), record("futuredd", 1, 40.0)]
     lines = markdown_table(records).splitlines()
     assert lines[0] == "| dataset | FutureDD | DD |"
-    assert lines[2] == "| hopper-medium (D2) | **35.0 ± 5.0** | 15.0 ± 5.0 |"
+    assert lines[2] == "| hopper-medium (D2) | **35.0 ± 7.1** | 15.0 ± 7.1 |"
 
 
 def test_ray_backend_runs_a_tiny_sweep_on_a_local_ray_and_reports_a_failed_run(tiny_hopper, tmp_path):

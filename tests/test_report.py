@@ -1,11 +1,13 @@
-"""benchmarking.report: a cell of one seed shows n=1, not a std of 0."""
+"""benchmarking.report: a cell of one seed shows n=1, not a std of 0; the significance mark; the POMDP gap."""
 
-from benchmarking.report import markdown_table
+import pytest
+
+from benchmarking.report import markdown_table, pomdp_gap_table, welch_p
 from benchmarking.runs import ONLINE, RunSpec
 
 
-def _record(method, kind, seed, score):
-    return {"spec": RunSpec(method, "Hopper", kind, "D2", seed, steps=1).__dict__,
+def _record(method, kind, seed, score, mask="D2"):
+    return {"spec": RunSpec(method, "Hopper", kind, mask, seed, steps=1).__dict__,
             "scores": {"mean_normalized": score}}
 
 
@@ -13,6 +15,33 @@ def test_a_single_seed_cell_shows_n_1_and_the_note_says_so():
     records = [_record("dd", "medium", 0, 10.0), _record("dd", "medium", 1, 20.0),
                _record("sac_online", ONLINE, 0, 9.72)]
     lines = markdown_table(records).splitlines()
-    assert lines[2] == "| hopper-medium (D2) | **15.0 ± 5.0** | – |"
+    assert lines[2] == "| hopper-medium (D2) | **15.0 ± 7.1** | – |"  # std with ddof=1
     assert lines[3] == "| hopper-online (D2) | – | **9.7 (n=1)** |"
-    assert "mean ± std over 1/2 seeds (n=1: a single seed, no std)" in lines[-1]
+    assert "mean ± std (ddof=1) over 1/2 seeds (n=1: a single seed, no std)" in lines[-1]
+
+
+def test_futuredd_is_marked_where_it_beats_dd_with_p_below_0_05():
+    clear = [_record("futuredd", "medium", s, v) for s, v in enumerate([30.0, 31.0, 32.0])]
+    clear += [_record("dd", "medium", s, v) for s, v in enumerate([10.0, 11.0, 12.0])]
+    close = [_record("futuredd", "medium-expert", s, v) for s, v in enumerate([30.0, 10.0, 20.0])]
+    close += [_record("dd", "medium-expert", s, v) for s, v in enumerate([25.0, 5.0, 15.0])]
+    assert welch_p([30.0, 10.0, 20.0], [25.0, 5.0, 15.0]) > 0.05
+    lines = markdown_table(clear + close).splitlines()
+    assert lines[2] == "| hopper-medium (D2) | **31.0 ± 1.0** † | 11.0 ± 1.0 |"
+    assert lines[3] == "| hopper-medium-expert (D2) | **20.0 ± 10.0** | 15.0 ± 10.0 |"
+    assert "†: FutureDD above DD, one-sided Welch t-test p < 0.05" in lines[-1]
+    assert "†" not in markdown_table(close)
+
+
+def test_the_pomdp_gap_and_the_share_each_method_closes():
+    records = [_record("dd", "medium", s, v, mask="F") for s, v in enumerate([50.0, 70.0])]
+    records += [_record("dd", "medium", s, v) for s, v in enumerate([10.0, 30.0])]
+    records += [_record("futuredd", "medium", s, v) for s, v in enumerate([30.0, 40.0])]
+    records += [_record("bc", "medium", s, v) for s, v in enumerate([0.0, 10.0])]
+    records += [_record("dd", "medium-expert", 0, 5.0)]  # no full-state run: no gap row
+    lines = pomdp_gap_table(records).splitlines()
+    assert lines[0] == "| dataset | DD on F | DD on D2 | gap | share closed: FutureDD | share closed: BC |"
+    assert lines[2] == "| hopper-medium | 60.0 ± 14.1 | 20.0 ± 14.1 | 40.0 | 38% | -38% |"
+    assert len([line for line in lines if line.startswith("| hopper")]) == 1
+    with pytest.raises(ValueError, match="under both F and D2"):
+        pomdp_gap_table(records[2:])
