@@ -49,6 +49,7 @@ CONFIGS: dict[str, tuple[str, str]] = {
     # The inverse dynamics without z: it cannot read the action off an encoder z that planning lacks.
     "fdd_noinvz_b001": ("futuredd", "inverse_latent=false,beta=0.01"),
     "fdd_obs_noinvz_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,beta=0.01"),
+    "fdd_select_noinvz_b001": ("futuredd", "select_samples=32,inverse_latent=false,beta=0.01"),
     # History-conditioned inverse dynamics f(o_{t-3..t}, o_{t+1}): for both methods, as it is not about z.
     "dd_invhist": ("dd", "inverse_history=3"),
     "fdd_obs_noinvz_invhist_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,inverse_history=3,"
