@@ -46,6 +46,10 @@ class FutureDDConfig:
     # Sample and select (PDT, Dichotomy of Control): N prior samples of z_t, the best by a return head g(o, z).
     select_samples: int = 0
     value_hidden: int = 128
+    # None: L_diff is one mean over every denoised entry, o's and z's alike (the paper's). A float w: the mean over
+    # the observation entries plus w times the mean over the z entries, so that z's larger errors do not take the
+    # shared U-Net's gradient from the observations that the actions are read from.
+    latent_loss_weight: float | None = None
     # Diffusion over s = (o, z), temporal U-Net with classifier-free return guidance.
     diffusion_steps: int = 20
     unet_dim: int = 32
@@ -112,6 +116,8 @@ class FutureDDConfig:
             problems.append(f"latent_inpaint must be 'full' or 'obs', not {self.latent_inpaint!r}")
         if not 0.0 <= self.prior_history_prob <= 1.0:
             problems.append(f"prior_history_prob must be in [0, 1], not {self.prior_history_prob}")
+        if self.latent_loss_weight is not None and self.latent_loss_weight < 0:
+            problems.append(f"latent_loss_weight must be None or >= 0, not {self.latent_loss_weight}")
         if self.free_bits < 0 or self.prior_layers < 1 or self.select_samples < 0:
             problems.append("need free_bits >= 0, prior_layers >= 1 and select_samples >= 0")
         if self.uses_latent and self.latent_inpaint == "obs" and (self.select_samples or self.prior_history_prob):

@@ -75,6 +75,17 @@ class FutureDDModel(nn.Module):
         return self.inverse(seen[:, :-1], seen[:, 1:], context)
 
     # ----------------------------------------------------------------- training
+    def diffusion_loss(self, errors: torch.Tensor, targets: torch.Tensor, logs: dict) -> torch.Tensor:
+        """L_diff from the squared eps errors (B, H, state_dim) on the ``targets`` entries; see
+        ``latent_loss_weight``. The observations' and z's means go to ``logs`` either way."""
+        if not self.config.uses_latent:
+            return masked_mean(errors, targets)
+        logs["diffusion_obs"] = masked_mean(errors[..., : self.obs_dim], targets[..., : self.obs_dim])
+        logs["diffusion_z"] = masked_mean(errors[..., self.obs_dim:], targets[..., self.obs_dim:])
+        if self.config.latent_loss_weight is None:
+            return masked_mean(errors, targets)
+        return logs["diffusion_obs"] + self.config.latent_loss_weight * logs["diffusion_z"]
+
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         cfg = self.config
         obs, row_valid = batch["obs"], batch["row_valid"]
@@ -115,7 +126,7 @@ class FutureDDModel(nn.Module):
         x_k = x_k * row_valid[..., None]  # rows past the episode's end are zeros: padding moves no loss
         use_returns = (torch.rand(b, device=device) >= cfg.condition_dropout).to(obs.dtype)
         eps = self.unet(x_k, k, batch["returns"], use_returns)
-        diffusion_loss = masked_mean((eps - noise) ** 2, self.diffusion_targets(row_valid))
+        diffusion_loss = self.diffusion_loss((eps - noise) ** 2, self.diffusion_targets(row_valid), logs)
 
         predicted = self.inverse_actions(states, row_valid)
         pair_valid = batch["action_valid"][:, :-1] & row_valid[:, 1:]

@@ -151,6 +151,26 @@ def test_prior_history_prob_one_in_paints_the_prior_mean():
     torch.testing.assert_close(x[:, :c, obs_dim:], mu_p[:, :c])
 
 
+@pytest.mark.parametrize("weight", [None, 0.0, 0.3])
+def test_latent_loss_weight_splits_the_diffusion_loss_into_observations_and_z(weight):
+    model, batch = _model_and_batch(latent_loss_weight=weight)
+    obs_dim, dim = model.obs_dim, model.state_dim
+    errors = torch.rand(8, model.config.horizon, dim)
+    targets = model.diffusion_targets(batch["row_valid"])
+    logs = {}
+    loss = model.diffusion_loss(errors, targets, logs)
+    obs_mean = errors[..., :obs_dim][targets[..., :obs_dim]].mean()
+    z_mean = errors[..., obs_dim:][targets[..., obs_dim:]].mean()
+    torch.testing.assert_close(logs["diffusion_obs"], obs_mean)
+    torch.testing.assert_close(logs["diffusion_z"], z_mean)
+    expected = errors[targets].mean() if weight is None else obs_mean + weight * z_mean  # None: the paper's one mean
+    torch.testing.assert_close(loss, expected)
+    if weight == 0.0:  # z's errors then move nothing
+        moved = errors.clone()
+        moved[..., obs_dim:] += 5.0
+        torch.testing.assert_close(model.diffusion_loss(moved, targets, {}), loss)
+
+
 def test_bad_mechanism_settings_are_clear_errors():
     with pytest.raises(ValueError, match="latent_inpaint must be"):
         make_config("cpu", latent_inpaint="z")
@@ -158,6 +178,8 @@ def test_bad_mechanism_settings_are_clear_errors():
         make_config("cpu", latent_inpaint="obs", select_samples=8)
     with pytest.raises(ValueError, match="prior_history_prob"):
         make_config("cpu", prior_history_prob=1.5)
+    with pytest.raises(ValueError, match="latent_loss_weight"):
+        make_config("cpu", latent_loss_weight=-1.0)
     make_config("cpu", variant="dd", latent_inpaint="obs")  # no latent: nothing to conflict with
 
 
