@@ -64,3 +64,58 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
                         "zeros": inverse_mse(torch.zeros_like(mu_q)), "shuffled": inverse_mse(shuffled)},
         "n_windows": n_windows,
     }
+
+
+@torch.no_grad()
+def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, mask=None) -> dict[str, Any]:
+    """How well the planning (EMA) networks denoise and plan on ``n_windows`` training windows; for DD too.
+
+    ``obs_eps_mse``: the denoiser's eps error on the observation channels of the planned rows, at noise steps
+    K/4, K/2 and K-1 (with returns); the actions are read from these channels, so a latent that raises it hurts.
+    ``plan_next_obs_mse`` and ``plan_action_mse``: one plan per window from its history rows (z in-painted as
+    planning does: the prior's mean at the agent's target return), against the data's next observation and
+    action (both normalized). A broken planner shows errors far above the inverse dynamics' own error on the
+    real next observation (``inverse_on_data_mse``).
+    """
+    if agent.obs_normalizer is None:
+        raise ValueError("the agent is not trained yet: learn() or load() it first")
+    model, cfg = agent.ema, agent.config
+    batch = WindowSampler(agent.masked_episodes(dataset, mask), cfg, agent.obs_normalizer,
+                          agent.action_normalizer).sample(n_windows, np.random.default_rng(seed))
+    obs, valid = batch["obs"], batch["row_valid"]
+    b, h, c, obs_dim = obs.shape[0], obs.shape[1], cfg.history, model.obs_dim
+    g = torch.Generator().manual_seed(seed)
+    history_rows = (torch.arange(h) < c).expand(b, h)
+    states = obs
+    if cfg.uses_latent:
+        mu_q, log_std_q = model.encode(batch)
+        states = torch.cat([obs, mu_q + log_std_q.exp() * torch.randn(mu_q.shape, generator=g)], dim=-1)
+    planned_rows = (~history_rows & valid)[..., None].expand(-1, -1, obs_dim)
+    obs_eps = {}
+    for k in sorted({cfg.diffusion_steps // 4, cfg.diffusion_steps // 2, cfg.diffusion_steps - 1}):
+        steps = torch.full((b,), k)
+        noise = torch.randn(states.shape, generator=g)
+        x_k = torch.where(model.known(history_rows), states, model.diffusion.q_sample(states, steps, noise))
+        eps = model.unet(x_k * valid[..., None], steps, batch["returns"], torch.ones(b))
+        obs_eps[str(k)] = float(((eps - noise)[..., :obs_dim] ** 2)[planned_rows].mean())
+    history, target = obs[:, :c], float(agent.target_return)
+
+    def draw(shape):
+        return torch.randn(shape, generator=g)
+
+    if cfg.uses_latent:
+        z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw)
+        history = torch.cat([history, z.reshape(b, c, -1)], dim=-1)
+    actions, x0 = model.plan(history, torch.full((b,), c), target, agent.guidance_weight, draw, "ddpm",
+                             cfg.diffusion_steps)
+    has_action = batch["action_valid"][:, c - 1] & valid[:, c]
+    data_action = batch["actions"][:, c - 1]
+    real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)
+    on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool))[:, 0]
+    return {
+        "obs_eps_mse": obs_eps,
+        "plan_next_obs_mse": float(((x0[:, c, :obs_dim] - obs[:, c]) ** 2).mean(-1)[has_action].mean()),
+        "plan_action_mse": float(((actions - data_action) ** 2).mean(-1)[has_action].mean()),
+        "inverse_on_data_mse": float(((on_data - data_action) ** 2).mean(-1)[has_action].mean()),
+        "n_windows": n_windows,
+    }

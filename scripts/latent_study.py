@@ -75,17 +75,20 @@ def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
     import torch
 
     from futuredd_agent import FutureDD
-    from futuredd_agent.diagnostics import latent_diagnostics
+    from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
     from offline_data.loading import load_masked
 
     path = out / "diagnostics" / f"{spec.run_id}.json"
-    if path.exists() or spec.method == "dd":
+    if path.exists():
         return
     torch.set_num_threads(1)
     agent = FutureDD.load(agents / spec.run_id)
     with minari_root(datasets_root):
         data = load_masked(spec.dataset_id, spec.env_id)
-    write_json(path, {"run_id": spec.run_id, "latent": latent_diagnostics(agent, data)})
+    record = {"run_id": spec.run_id, "planning": planning_diagnostics(agent, data)}
+    if agent.config.uses_latent:
+        record["latent"] = latent_diagnostics(agent, data)
+    write_json(path, record)
 
 
 def table(out: Path) -> str:
@@ -116,14 +119,32 @@ def table(out: Path) -> str:
 def _diagnostics_table(out: Path) -> list[str]:
     stats: dict[str, list[dict]] = {}
     names = {r["run_id"]: config_name(r) for r in load_results(out)}
+    planning: dict[str, list[dict]] = {}
     for path in sorted((out / "diagnostics").rglob("*.json")):
         record = json.loads(path.read_text())
         if record["run_id"] in names:
-            stats.setdefault(names[record["run_id"]], []).append(record["latent"])
+            if "latent" in record:
+                stats.setdefault(names[record["run_id"]], []).append(record["latent"])
+            if "planning" in record:  # diagnostics written before planning_diagnostics have none
+                planning.setdefault(names[record["run_id"]], []).append(record["planning"])
+    lines = []
+    if planning:
+        lines += ["| configuration | runs | denoiser's eps MSE on planned observations, k = K/4 / K/2 / K-1 | "
+                  "plan: next-observation MSE | plan: action MSE | inverse dynamics on the data's next "
+                  "observation: action MSE |", "|---|---|---|---|---|---|"]
+        for name in (n for n in CONFIGS if n in planning):
+            runs = planning[name]
+            eps = " / ".join(f"{np.mean([r['obs_eps_mse'][k] for r in runs]):.4f}"
+                             for k in sorted(runs[0]["obs_eps_mse"], key=int))
+            means = [np.mean([r[key] for r in runs]) for key in
+                     ("plan_next_obs_mse", "plan_action_mse", "inverse_on_data_mse")]
+            lines.append(f"| {name} | {len(runs)} | {eps} | " + " | ".join(f"{m:.4f}" for m in means) + " |")
+        lines += ["", "Planning diagnostics (`futuredd_agent.diagnostics.planning_diagnostics`) on 256 training "
+                  "windows per run, planning (EMA) networks, normalized units, averaged over runs.", ""]
     if not stats:
-        return []
-    lines = ["| configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, z from "
-             "encoder / prior / zeros |", "|---|---|---|---|---|"]
+        return lines
+    lines += ["| configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, z from "
+              "encoder / prior / zeros |", "|---|---|---|---|---|"]
     for name in (n for n in CONFIGS if n in stats):
         runs = stats[name]
         kl = np.mean([r["kl_standard"] for r in runs])

@@ -1,11 +1,12 @@
 """The latent diagnostics tell a collapsed encoder from an informative one."""
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
 from futuredd_agent import FutureDD
-from futuredd_agent.diagnostics import latent_diagnostics
+from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
 
 
 def trained_agent(episodes, **overrides) -> FutureDD:
@@ -47,6 +48,24 @@ def test_diagnostics_need_a_trained_agent_with_a_latent(hopper_random_episodes):
     dd = FutureDD(env.observation_space, env.action_space, config="cpu", variant="dd")
     with pytest.raises(ValueError, match="no future latent"):
         latent_diagnostics(dd, hopper_random_episodes)
+
+
+@pytest.mark.parametrize("variant", ["dd", "futuredd"])
+def test_planning_diagnostics_see_a_broken_denoiser_and_a_broken_inverse(hopper_random_episodes, variant):
+    agent = trained_agent(hopper_random_episodes, variant=variant)
+    base = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
+    assert set(base["obs_eps_mse"]) == {"5", "10", "19"} and base["n_windows"] == 32
+    assert all(np.isfinite(v) for v in [*base["obs_eps_mse"].values(), base["plan_next_obs_mse"]])
+    forward = agent.ema.unet.forward
+    agent.ema.unet.forward = lambda x, *args: forward(x, *args) + 3.0  # every eps off by 3
+    broken = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
+    assert all(broken["obs_eps_mse"][k] > base["obs_eps_mse"][k] + 5.0 for k in base["obs_eps_mse"])
+    agent.ema.unet.forward = forward
+    with torch.no_grad():
+        agent.ema.inverse[-1].bias.add_(2.0)  # actions off by 2: the inverse's own error shows it
+    worse = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
+    assert worse["inverse_on_data_mse"] > base["inverse_on_data_mse"] + 1.0
+    assert worse["plan_action_mse"] > base["plan_action_mse"] + 1.0
 
 
 def test_diagnose_script_trains_saves_and_reloads(tiny_hopper, tmp_path):
