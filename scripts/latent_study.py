@@ -50,6 +50,11 @@ CONFIGS: dict[str, tuple[str, str]] = {
     "fdd_noinvz_b001": ("futuredd", "inverse_latent=false,beta=0.01"),
     "fdd_obs_noinvz_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,beta=0.01"),
     "fdd_select_noinvz_b001": ("futuredd", "select_samples=32,inverse_latent=false,beta=0.01"),
+    # L_diff with z's mean weighted by 0.1: z's errors no longer take the U-Net from the observations.
+    "fdd_lw01": ("futuredd", "latent_loss_weight=0.1"),
+    "fdd_obs_noinvz_lw01_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,beta=0.01,"
+                                             "latent_loss_weight=0.1"),
+    "fdd_noinvz_lw01_b001": ("futuredd", "inverse_latent=false,beta=0.01,latent_loss_weight=0.1"),
     # History-conditioned inverse dynamics f(o_{t-3..t}, o_{t+1}): for both methods, as it is not about z.
     "dd_invhist": ("dd", "inverse_history=3"),
     "fdd_obs_noinvz_invhist_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,inverse_history=3,"
