@@ -176,17 +176,20 @@ def main(argv=None) -> None:
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--diagnose-only", action="store_true",
+                        help="train nothing: diagnose the listed runs that are finished and have a saved agent")
     args = parser.parse_args(argv)
     out, agents = Path(args.out), Path(args.agents)
     # Seed-major: a study cut off early has every cell, with fewer seeds.
     specs = [spec_of(name, args.task, kind, args.mask, seed, args.steps, args.episodes)
              for seed in args.seeds for kind in args.kinds for name in args.configs]
     if not args.report_only:
-        outcome = run_sweep(specs, out, args.root, workers=args.workers, progress=False,
-                            model_dirs={s.run_id: agents / s.run_id for s in specs})
-        print(f"{len(outcome.completed)} runs done, {len(outcome.skipped)} skipped, {len(outcome.failed)} failed",
-              flush=True)
-        done = [s for s in specs if s.run_id not in outcome.failed and (agents / s.run_id).exists()]
+        if not args.diagnose_only:
+            outcome = run_sweep(specs, out, args.root, workers=args.workers, progress=False,
+                                model_dirs={s.run_id: agents / s.run_id for s in specs})
+            print(f"{len(outcome.completed)} runs done, {len(outcome.skipped)} skipped, {len(outcome.failed)} "
+                  f"failed", flush=True)
+        done = [s for s in specs if s.result_path(out).exists() and (agents / s.run_id).exists()]
         with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as pool:
             for future in [pool.submit(diagnose, s, out, agents, args.root) for s in done]:
                 future.result()
