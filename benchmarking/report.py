@@ -59,7 +59,8 @@ MARKED = ("futuredd", "dd")
 SIGNIFICANCE = 0.05
 
 
-def _cell(scores: list[float]) -> str:
+def format_cell(scores: list[float]) -> str:
+    """mean ± std (ddof=1) over seeds, or the one value and n=1."""
     # One seed has no spread to show: "± 0.0" would read as a measured std.
     return f"{np.mean(scores):.1f} ± {np.std(scores, ddof=1):.1f}" if len(scores) > 1 else f"{scores[0]:.1f} (n=1)"
 
@@ -80,7 +81,7 @@ def markdown_table(records: list[dict]) -> str:
             if not scores:
                 out.append("–")
                 continue
-            text = f"**{_cell(scores)}**" if means[m] == best else _cell(scores)
+            text = f"**{format_cell(scores)}**" if means[m] == best else format_cell(scores)
             if m == MARKED[0]:
                 p = welch_p(scores, cells.get((row, MARKED[1]), []))
                 if p is not None and p < SIGNIFICANCE:
@@ -122,7 +123,7 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
             scores = cells.get((rows[partial], m))
             shares.append("–" if not scores or gap == 0 else
                           f"{100 * (np.mean(scores) - np.mean(partial_scores)) / gap:.0f}%")
-        lines.append(f"| {dataset} | {_cell(full_scores)} | {_cell(partial_scores)} | {gap:.1f} | "
+        lines.append(f"| {dataset} | {format_cell(full_scores)} | {format_cell(partial_scores)} | {gap:.1f} | "
                      + " | ".join(shares) + " |")
     if len(lines) == 2:
         raise ValueError(f"no dataset has {METHODS[reference].label} results under both {full} and {partial}")

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarking.report import load_results, welch_p
+from benchmarking.report import format_cell, load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
@@ -111,7 +111,7 @@ def table(out: Path) -> str:
             if not values:
                 cells.append("–")
                 continue
-            cell = f"{np.mean(values):.1f} ± {np.std(values, ddof=1) if len(values) > 1 else 0:.1f} (n={len(values)})"
+            cell = format_cell(values) + (f" (n={len(values)})" if len(values) > 1 else "")
             p = welch_p(values, scores.get((row, BASELINE), [])) if name != BASELINE else None
             cells.append(cell + (f", p={p:.3f}" if p is not None else ""))
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
