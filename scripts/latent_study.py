@@ -55,6 +55,9 @@ CONFIGS: dict[str, tuple[str, str]] = {
     "fdd_obs_noinvz_lw01_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,beta=0.01,"
                                              "latent_loss_weight=0.1"),
     "fdd_noinvz_lw01_b001": ("futuredd", "inverse_latent=false,beta=0.01,latent_loss_weight=0.1"),
+    # The same, with z made to carry the future: a KL floor of 0.5 nats per dim, or a tenth of the β.
+    "fdd_noinvz_lw01_fb05": ("futuredd", "inverse_latent=false,latent_loss_weight=0.1,free_bits=0.5"),
+    "fdd_noinvz_lw01_b0001": ("futuredd", "inverse_latent=false,beta=0.001,latent_loss_weight=0.1"),
     # History-conditioned inverse dynamics f(o_{t-3..t}, o_{t+1}): for both methods, as it is not about z.
     "dd_invhist": ("dd", "inverse_history=3"),
     "fdd_obs_noinvz_invhist_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,inverse_history=3,"
