@@ -59,10 +59,11 @@ MARKED = ("futuredd", "dd")
 SIGNIFICANCE = 0.05
 
 
-def format_cell(scores: list[float]) -> str:
-    """mean ± std (ddof=1) over seeds, or the one value and n=1."""
-    # One seed has no spread to show: "± 0.0" would read as a measured std.
-    return f"{np.mean(scores):.1f} ± {np.std(scores, ddof=1):.1f}" if len(scores) > 1 else f"{scores[0]:.1f} (n=1)"
+def format_cell(scores: list[float], count: bool = False) -> str:
+    """mean ± std (ddof=1) over seeds, or the one value and n=1; ``count`` adds n to a cell of several too."""
+    if len(scores) == 1:  # one seed has no spread to show: "± 0.0" would read as a measured std
+        return f"{scores[0]:.1f} (n=1)"
+    return f"{np.mean(scores):.1f} ± {np.std(scores, ddof=1):.1f}" + (f" (n={len(scores)})" if count else "")
 
 
 def markdown_table(records: list[dict]) -> str:

@@ -114,7 +114,7 @@ def table(out: Path) -> str:
             if not values:
                 cells.append("–")
                 continue
-            cell = format_cell(values) + (f" (n={len(values)})" if len(values) > 1 else "")
+            cell = format_cell(values, count=True)
             p = welch_p(values, scores.get((row, BASELINE), [])) if name != BASELINE else None
             cells.append(cell + (f", p={p:.3f}" if p is not None else ""))
         lines.append(f"| {row} | " + " | ".join(cells) + " |")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarking import evaluate
-from benchmarking.report import load_results, welch_p
+from benchmarking.report import format_cell, load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
@@ -101,8 +101,7 @@ def table(out: Path, speed: Path | None) -> str:
             if not values:
                 cells += ["–", "–", "–"]
                 continue
-            spread = np.std(values, ddof=1) if len(values) > 1 else 0.0
-            cells.append(f"{np.mean(values):.1f} ± {spread:.1f} (n={len(values)})")
+            cells.append(format_cell(values, count=True))
             paired = len(base) == len(values)
             p = welch_p(values, base, alternative="less") if paired and name != names[0] else None
             change = f"{np.mean(values) - np.mean(base):+.1f}" if paired and base else "–"

@@ -8,7 +8,7 @@ from torch import nn
 
 class InverseDynamics(nn.Sequential):
     """``state_dim``: what f sees of each of the two rows; ``context_dim``: extra inputs about row t
-    (its past observations, ``FutureDDModel.inverse_context``), 0 for Decision Diffuser's f."""
+    (its past observations, built by ``FutureDDModel.inverse_actions``), 0 for Decision Diffuser's f."""
 
     def __init__(self, state_dim: int, action_dim: int, hidden: int = 256, context_dim: int = 0):
         super().__init__(
