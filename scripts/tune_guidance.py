@@ -105,13 +105,23 @@ def best_points(table) -> dict[tuple[str, str], tuple[float, float]]:
 
 def apply_one(record: dict, agents: Path, apply_dir: Path, point: tuple[float, float], chosen_on: list[int],
               root) -> None:
+    """Re-evaluate one run at ``point``; at the agent's own setting, reuse its benchmark scores, which
+    re-evaluation reproduces exactly (the same agent, episodes and seeds)."""
+    from futuredd_agent import FutureDD
+
     spec = RunSpec(**record["spec"])
     path = spec.result_path(apply_dir)
     if path.exists():
         return
-    target_return, scores, seconds = _evaluate(spec, agents, *point, spec.eval_episodes, spec.episode_seed, root)
+    saved = FutureDD.load(agents / spec.run_id)
+    if point == (saved.guidance_weight, 1.0):
+        target_return, scores, seconds, reused = saved.target_return, record["scores"], 0.0, True
+    else:
+        target_return, scores, seconds = _evaluate(spec, agents, *point, spec.eval_episodes, spec.episode_seed, root)
+        reused = False
     tuning = {"guidance_weight": point[0], "target_fraction": point[1], "target_return": target_return,
-              "chosen_on_seeds": chosen_on, "validation_seed": VALIDATION_SEED, "evaluate_wall_time_s": seconds}
+              "chosen_on_seeds": chosen_on, "validation_seed": VALIDATION_SEED, "evaluate_wall_time_s": seconds,
+              "reused_benchmark_scores": reused}
     write_json(path, {**record, "scores": scores, "tuning": tuning})
 
 

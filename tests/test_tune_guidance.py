@@ -50,12 +50,30 @@ def test_the_best_setting_has_the_highest_mean_and_needs_every_point_complete():
     assert tune_guidance.best_points(table) == {("hopper-medium (D2)", "dd"): (2.0, 1.0)}
 
 
-def test_re_evaluation_at_the_untuned_setting_reproduces_the_benchmarks_evaluation(trained_runs, tmp_path):
+def test_re_evaluation_at_the_untuned_setting_reproduces_the_benchmarks_evaluation(trained_runs):
+    specs, base, agents, root = trained_runs
+    record = json.loads(specs[0].result_path(base / "results").read_text())
+    default = FutureDD.load(agents / specs[0].run_id).guidance_weight
+    _, scores, _ = tune_guidance._evaluate(specs[0], agents, default, 1.0, specs[0].eval_episodes,
+                                           specs[0].episode_seed, root)
+    assert scores["returns"] == record["scores"]["returns"]
+
+
+def test_apply_reuses_the_scores_at_the_agents_own_setting_and_evaluates_elsewhere(trained_runs, tmp_path,
+                                                                                  monkeypatch):
     specs, base, agents, root = trained_runs
     record = json.loads(specs[0].result_path(base / "results").read_text())
     default = (FutureDD.load(agents / specs[0].run_id).guidance_weight, 1.0)
-    tune_guidance.apply_one(record, agents, tmp_path, default, [1], root)
-    assert finished(specs[0], tmp_path)  # the same spec, so the study's report tabulates it
-    applied = json.loads(specs[0].result_path(tmp_path).read_text())
-    assert applied["scores"]["returns"] == record["scores"]["returns"]
+    played = []
+    real = tune_guidance._evaluate
+    monkeypatch.setattr(tune_guidance, "_evaluate", lambda *a: played.append(a[2:4]) or real(*a))
+    tune_guidance.apply_one(record, agents, tmp_path / "default", default, [1], root)
+    assert played == []  # reused: re-evaluation reproduces it exactly (the test above)
+    assert finished(specs[0], tmp_path / "default")  # the same spec, so the study's report tabulates it
+    applied = json.loads(specs[0].result_path(tmp_path / "default").read_text())
+    assert applied["scores"] == record["scores"] and applied["tuning"]["reused_benchmark_scores"]
     assert applied["tuning"]["guidance_weight"] == default[0] and applied["tuning"]["chosen_on_seeds"] == [1]
+    tune_guidance.apply_one(record, agents, tmp_path / "tuned", (default[0], 0.5), [1], root)
+    assert played == [(default[0], 0.5)]
+    applied = json.loads(specs[0].result_path(tmp_path / "tuned").read_text())
+    assert not applied["tuning"]["reused_benchmark_scores"] and applied["tuning"]["target_fraction"] == 0.5
