@@ -58,6 +58,12 @@ CONFIGS: dict[str, tuple[str, str]] = {
     # The same, with z made to carry the future: a KL floor of 0.5 nats per dim, or a tenth of the β.
     "fdd_noinvz_lw01_fb05": ("futuredd", "inverse_latent=false,latent_loss_weight=0.1,free_bits=0.5"),
     "fdd_noinvz_lw01_b0001": ("futuredd", "inverse_latent=false,beta=0.001,latent_loss_weight=0.1"),
+    # The floor keeps z informative, and then the prior's z plans worse than the encoder's (the prior gap): half the
+    # windows train on the prior's mean in history rows, as planning has; or the best of 32 prior samples by return.
+    "fdd_consistent_noinvz_lw01_fb05": ("futuredd", "inverse_latent=false,latent_loss_weight=0.1,free_bits=0.5,"
+                                                    "prior_history_prob=0.5"),
+    "fdd_select_noinvz_lw01_fb05": ("futuredd", "inverse_latent=false,latent_loss_weight=0.1,free_bits=0.5,"
+                                                "select_samples=32"),
     # History-conditioned inverse dynamics f(o_{t-3..t}, o_{t+1}): for both methods, as it is not about z.
     "dd_invhist": ("dd", "inverse_history=3"),
     "fdd_obs_noinvz_invhist_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,inverse_history=3,"
