@@ -75,7 +75,9 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     ``plan_next_obs_mse`` and ``plan_action_mse``: one plan per window from its history rows (z in-painted as
     planning does: the prior's mean at the agent's target return), against the data's next observation and
     action (both normalized). A broken planner shows errors far above the inverse dynamics' own error on the
-    real next observation (``inverse_on_data_mse``).
+    real next observation (``inverse_on_data_mse``). ``plan_with_encoder_z`` (with in-painted z): the same plans
+    with the encoder's mean on the history rows, which has seen the future: what a prior that matched the encoder
+    would give, so its distance to the first pair is the prior gap's cost.
     """
     if agent.obs_normalizer is None:
         raise ValueError("the agent is not trained yet: learn() or load() it first")
@@ -103,19 +105,29 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     def draw(shape):
         return torch.randn(shape, generator=g)
 
-    if cfg.uses_latent:
-        z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw)
-        history = torch.cat([history, z.reshape(b, c, -1)], dim=-1)
-    actions, x0 = model.plan(history, torch.full((b,), c), target, agent.guidance_weight, draw, "ddpm",
-                             cfg.diffusion_steps)
     has_action = batch["action_valid"][:, c - 1] & valid[:, c]
     data_action = batch["actions"][:, c - 1]
+
+    def plan_errors(history_z: torch.Tensor | None) -> tuple[float, float]:
+        rows = history if history_z is None else torch.cat([history, history_z], dim=-1)
+        actions, x0 = model.plan(rows, torch.full((b,), c), target, agent.guidance_weight, draw, "ddpm",
+                                 cfg.diffusion_steps)
+        return (float(((x0[:, c, :obs_dim] - obs[:, c]) ** 2).mean(-1)[has_action].mean()),
+                float(((actions - data_action) ** 2).mean(-1)[has_action].mean()))
+
+    planned_z = None
+    if cfg.uses_latent:
+        planned_z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw).reshape(b, c, -1)
+    next_obs_mse, action_mse = plan_errors(planned_z)
     real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)
     on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool))[:, 0]
-    return {
+    result = {
         "obs_eps_mse": obs_eps,
-        "plan_next_obs_mse": float(((x0[:, c, :obs_dim] - obs[:, c]) ** 2).mean(-1)[has_action].mean()),
-        "plan_action_mse": float(((actions - data_action) ** 2).mean(-1)[has_action].mean()),
+        "plan_next_obs_mse": next_obs_mse,
+        "plan_action_mse": action_mse,
         "inverse_on_data_mse": float(((on_data - data_action) ** 2).mean(-1)[has_action].mean()),
         "n_windows": n_windows,
     }
+    if cfg.uses_latent and cfg.inpaints_latent:
+        result["plan_with_encoder_z"] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(mu_q[:, :c])))
+    return result

@@ -145,16 +145,23 @@ def _diagnostics_table(out: Path) -> list[str]:
     if planning:
         lines += ["| configuration | runs | denoiser's eps MSE on planned observations, k = K/4 / K/2 / K-1 | "
                   "plan: next-observation MSE | plan: action MSE | inverse dynamics on the data's next "
-                  "observation: action MSE |", "|---|---|---|---|---|---|"]
+                  "observation: action MSE | plan with the encoder's z: next-observation / action MSE |",
+                  "|---|---|---|---|---|---|---|"]
         for name in (n for n in CONFIGS if n in planning):
             runs = planning[name]
             eps = " / ".join(f"{np.mean([r['obs_eps_mse'][k] for r in runs]):.4f}"
                              for k in sorted(runs[0]["obs_eps_mse"], key=int))
             means = [np.mean([r[key] for r in runs]) for key in
                      ("plan_next_obs_mse", "plan_action_mse", "inverse_on_data_mse")]
-            lines.append(f"| {name} | {len(runs)} | {eps} | " + " | ".join(f"{m:.4f}" for m in means) + " |")
+            oracle = [r["plan_with_encoder_z"] for r in runs if "plan_with_encoder_z" in r]
+            encoder_z = (" / ".join(f"{np.mean([r[k] for r in oracle]):.4f}" for k in ("next_obs_mse", "action_mse"))
+                         + ("" if len(oracle) == len(runs) else f" ({len(oracle)} runs)")) if oracle else "–"
+            lines.append(f"| {name} | {len(runs)} | {eps} | " + " | ".join(f"{m:.4f}" for m in means)
+                         + f" | {encoder_z} |")
         lines += ["", "Planning diagnostics (`futuredd_agent.diagnostics.planning_diagnostics`) on 256 training "
-                  "windows per run, planning (EMA) networks, normalized units, averaged over runs.", ""]
+                  "windows per run, planning (EMA) networks, normalized units, averaged over runs; the plans' history rows "
+                  "hold the prior's z, as planning has, and in the last column the encoder's, which has seen the "
+                  "future (the prior gap's cost; – where no history z is in-painted).", ""]
     if not stats:
         return lines
     lines += ["| configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, z from "

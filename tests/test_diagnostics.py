@@ -84,3 +84,16 @@ def test_diagnose_script_trains_saves_and_reloads(tiny_hopper, tmp_path):
     for key in ("kl_standard", "kl_prior", "encoder_mu_std", "prior_mu_std"):  # the same EMA nets and windows
         assert loaded["latent"][key] == pytest.approx(trained["latent"][key], rel=1e-5)
     assert loaded["latent"]["inverse_mse"] == pytest.approx(trained["latent"]["inverse_mse"], rel=1e-5)
+
+
+def test_the_encoder_z_plan_bypasses_the_prior_and_dd_has_none(hopper_random_episodes):
+    agent = trained_agent(hopper_random_episodes)
+    base = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
+    prior = agent.ema.prior.forward
+    agent.ema.prior.forward = lambda *args: (prior(*args)[0] + 50.0, prior(*args)[1])  # a prior far off the encoder
+    off = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
+    assert off["plan_next_obs_mse"] != pytest.approx(base["plan_next_obs_mse"], rel=1e-3)  # planning asks the prior
+    assert off["plan_with_encoder_z"] == base["plan_with_encoder_z"]  # this plan never does
+    assert set(base["plan_with_encoder_z"]) == {"next_obs_mse", "action_mse"}
+    assert "plan_with_encoder_z" not in planning_diagnostics(trained_agent(hopper_random_episodes, variant="dd"),
+                                                             hopper_random_episodes, n_windows=32)
