@@ -108,8 +108,7 @@ def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
 def table(out: Path) -> str:
     scores: dict[tuple[str, str], list[float]] = {}
     for record in load_results(out):
-        row = f"{record['spec']['task'].lower()}-{record['spec']['kind']} ({record['spec']['mask']})"
-        scores.setdefault((row, config_name(record)), []).append(record["scores"]["mean_normalized"])
+        scores.setdefault((_row(record["spec"]), config_name(record)), []).append(record["scores"]["mean_normalized"])
     names = [n for n in CONFIGS if any(c == n for _, c in scores)]
     rows = list(dict.fromkeys(r for r, _ in scores))
     lines = ["| dataset | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
@@ -130,25 +129,38 @@ def table(out: Path) -> str:
     return "\n".join(lines)
 
 
+def _row(spec: dict) -> str:
+    return f"{spec['task'].lower()}-{spec['kind']} ({spec['mask']})"
+
+
 def _diagnostics_table(out: Path) -> list[str]:
-    stats: dict[str, list[dict]] = {}
-    names = {r["run_id"]: config_name(r) for r in load_results(out)}
-    planning: dict[str, list[dict]] = {}
+    """Diagnostics per dataset and configuration, averaged over its runs."""
+    records = {r["run_id"]: r for r in load_results(out)}
+    stats: dict[tuple[str, str], list[dict]] = {}
+    planning: dict[tuple[str, str], list[dict]] = {}
     for path in sorted((out / "diagnostics").rglob("*.json")):
-        record = json.loads(path.read_text())
-        if record["run_id"] in names:
-            if "latent" in record:
-                stats.setdefault(names[record["run_id"]], []).append(record["latent"])
-            if "planning" in record:  # diagnostics written before planning_diagnostics have none
-                planning.setdefault(names[record["run_id"]], []).append(record["planning"])
+        diagnosis = json.loads(path.read_text())
+        record = records.get(diagnosis["run_id"])
+        if record is None:
+            continue
+        key = (_row(record["spec"]), config_name(record))
+        if "latent" in diagnosis:
+            stats.setdefault(key, []).append(diagnosis["latent"])
+        if "planning" in diagnosis:  # diagnostics written before planning_diagnostics have none
+            planning.setdefault(key, []).append(diagnosis["planning"])
+    order = {name: i for i, name in enumerate(CONFIGS)}
+
+    def ordered(keys):
+        return sorted(keys, key=lambda k: (k[0], order.get(k[1], len(order))))
+
     lines = []
     if planning:
-        lines += ["| configuration | runs | denoiser's eps MSE on planned observations, k = K/4 / K/2 / K-1 | "
+        lines += ["| dataset | configuration | runs | denoiser's eps MSE on planned observations, k = K/4 / K/2 / K-1 | "
                   "plan: next-observation MSE | plan: action MSE | inverse dynamics on the data's next "
                   "observation: action MSE | plan with the encoder's z: next-observation / action MSE |",
-                  "|---|---|---|---|---|---|---|"]
-        for name in (n for n in CONFIGS if n in planning):
-            runs = planning[name]
+                  "|---|---|---|---|---|---|---|---|"]
+        for row, name in ordered(planning):
+            runs = planning[row, name]
             eps = " / ".join(f"{np.mean([r['obs_eps_mse'][k] for r in runs]):.4f}"
                              for k in sorted(runs[0]["obs_eps_mse"], key=int))
             means = [np.mean([r[key] for r in runs]) for key in
@@ -156,7 +168,7 @@ def _diagnostics_table(out: Path) -> list[str]:
             oracle = [r["plan_with_encoder_z"] for r in runs if "plan_with_encoder_z" in r]
             encoder_z = (" / ".join(f"{np.mean([r[k] for r in oracle]):.4f}" for k in ("next_obs_mse", "action_mse"))
                          + ("" if len(oracle) == len(runs) else f" ({len(oracle)} runs)")) if oracle else "–"
-            lines.append(f"| {name} | {len(runs)} | {eps} | " + " | ".join(f"{m:.4f}" for m in means)
+            lines.append(f"| {row} | {name} | {len(runs)} | {eps} | " + " | ".join(f"{m:.4f}" for m in means)
                          + f" | {encoder_z} |")
         lines += ["", "Planning diagnostics (`futuredd_agent.diagnostics.planning_diagnostics`) on 256 training "
                   "windows per run, planning (EMA) networks, normalized units, averaged over runs; the plans' history rows "
@@ -164,17 +176,18 @@ def _diagnostics_table(out: Path) -> list[str]:
                   "future (the prior gap's cost; – where no history z is in-painted).", ""]
     if not stats:
         return lines
-    lines += ["| configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, z from "
-              "encoder / prior / zeros |", "|---|---|---|---|---|"]
-    for name in (n for n in CONFIGS if n in stats):
-        runs = stats[name]
+    lines += ["| dataset | configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, z from "
+              "encoder / prior / zeros |", "|---|---|---|---|---|---|"]
+    for row, name in ordered(stats):
+        runs = stats[row, name]
         kl = np.mean([r["kl_standard"] for r in runs])
         spread = np.mean([np.mean(r["encoder_mu_std"]) for r in runs])
         mse = [np.mean([r["inverse_mse"][k] for r in runs]) for k in ("encoder_mean", "prior_mean", "zeros")]
-        lines.append(f"| {name} | {len(runs)} | {kl:.3f} | {spread:.3f} | "
+        lines.append(f"| {row} | {name} | {len(runs)} | {kl:.3f} | {spread:.3f} | "
                      + " / ".join(f"{m:.4f}" for m in mse) + " |")
     lines.append("")
-    lines.append("Diagnostics on 512 training windows per run, with the planning (EMA) networks, averaged over runs.")
+    lines.append("Diagnostics on 512 training windows per run, with the planning (EMA) networks, averaged over runs "
+                 "(the three inverse errors are equal by construction where the inverse dynamics does not see z).")
     return lines
 
 
