@@ -130,7 +130,7 @@ def table(out: Path) -> str:
 
 
 def _row(spec: dict) -> str:
-    return f"{spec['task'].lower()}-{spec['kind']} ({spec['mask']})"
+    return RunSpec(**spec).row
 
 
 def _diagnostics_table(out: Path) -> list[str]:
