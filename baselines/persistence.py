@@ -19,13 +19,14 @@ from futuredd_agent.checkpoint import (
     box_to_dict,
     check_env_mask,
     load_state_strict,
+    open_saved,
     read_json,
     read_tensors,
     same_box,
     versions,
     write_tensors,
 )
-from offline_data.safe_io import atomic_path, recover
+from offline_data.safe_io import atomic_path
 from offline_data.torch_state import restore_sb3_state, sb3_state
 
 WEIGHTS, BASELINE_JSON = "weights.safetensors", "baseline.json"
@@ -54,13 +55,8 @@ def save_baseline(model, path: str | Path, extra: dict[str, Any]) -> None:
 def read_baseline(path: str | Path, expected_class: str | None = None,
                   env: gym.Env | None = None) -> tuple[dict[str, Any], gym.spaces.Box, gym.spaces.Box]:
     """The JSON and spaces of a saved baseline, checked against ``expected_class`` and ``env``."""
-    path = recover(path)  # a save cut off mid-swap leaves the previous version
-    if not path.is_dir():
-        raise FileNotFoundError(f"{path} is not a saved baseline (expected a directory with {BASELINE_JSON})")
-    meta = read_json(path / BASELINE_JSON)
+    path, meta = open_saved(path, BASELINE_JSON, "baseline", FORMAT_VERSION)
     try:
-        if meta["format_version"] != FORMAT_VERSION:
-            raise ValueError(f"{path} has format version {meta['format_version']}; expected {FORMAT_VERSION}")
         observation_space, action_space = box_from_dict(meta["observation_space"]), box_from_dict(meta["action_space"])
         saved_class = meta["class"]
     except (KeyError, TypeError) as err:

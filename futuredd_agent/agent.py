@@ -22,6 +22,7 @@ from futuredd_agent.checkpoint import (
     box_from_dict,
     box_to_dict,
     load_state_strict,
+    open_saved,
     read_json,
     read_tensors,
     same_box,
@@ -351,13 +352,8 @@ class FutureDD:
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None) -> FutureDD:
         """Load a saved agent; with ``env``, check that its spaces match the checkpoint's."""
-        path = recover(path)  # a save cut off mid-swap leaves the previous version
-        if not path.is_dir():
-            raise FileNotFoundError(f"{path} is not a saved FutureDD agent (expected a directory with {AGENT_JSON})")
-        meta = read_json(path / AGENT_JSON)
+        path, meta = open_saved(path, AGENT_JSON, "FutureDD agent", FORMAT_VERSION)
         try:
-            if meta["format_version"] != FORMAT_VERSION:
-                raise ValueError(f"{path} has format version {meta['format_version']}; expected {FORMAT_VERSION}")
             observation_space = box_from_dict(meta["observation_space"])
             action_space = box_from_dict(meta["action_space"])
             config = FutureDDConfig.from_dict(meta["config"])

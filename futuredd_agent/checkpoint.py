@@ -18,6 +18,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from offline_data.safe_io import recover
+
 WEIGHTS, AGENT_JSON = "weights.safetensors", "agent.json"
 TRAINER_WEIGHTS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
 FORMAT_VERSION = 2  # 2: the banded future encoder
@@ -56,6 +58,20 @@ def read_json(path: Path) -> dict[str, Any]:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path} is corrupt: not valid JSON ({err})") from err
+
+
+def open_saved(path: str | Path, json_name: str, what: str, format_version: int) -> tuple[Path, dict[str, Any]]:
+    """The folder and JSON of a saved ``what``, checked to hold ``json_name`` in ``format_version``; a save cut
+    off mid-swap leaves the previous version, which this finds."""
+    path = recover(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path} is not a saved {what} (expected a directory with {json_name})")
+    meta = read_json(path / json_name)
+    if not isinstance(meta, dict) or "format_version" not in meta:
+        raise ValueError(f"{path / json_name} is corrupt or not a saved {what}: it has no format_version")
+    if meta["format_version"] != format_version:
+        raise ValueError(f"{path} has format version {meta['format_version']}; expected {format_version}")
+    return path, meta
 
 
 def read_tensors(path: Path) -> dict[str, torch.Tensor]:

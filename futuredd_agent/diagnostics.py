@@ -129,5 +129,5 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         "n_windows": n_windows,
     }
     if cfg.uses_latent and cfg.inpaints_latent:
-        result["plan_with_encoder_z"] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(mu_q[:, :c])))
+        result["plan_with_encoder_z"] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(mu_q[:, :c]), strict=True))
     return result

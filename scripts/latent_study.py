@@ -155,8 +155,8 @@ def _diagnostics_table(out: Path) -> list[str]:
 
     lines = []
     if planning:
-        lines += ["| dataset | configuration | runs | denoiser's eps MSE on planned observations, k = K/4 / K/2 / K-1 | "
-                  "plan: next-observation MSE | plan: action MSE | inverse dynamics on the data's next "
+        lines += ["| dataset | configuration | runs | denoiser's eps MSE on planned observations, k = K/4 / K/2 / "
+                  "K-1 | plan: next-observation MSE | plan: action MSE | inverse dynamics on the data's next "
                   "observation: action MSE | plan with the encoder's z: next-observation / action MSE |",
                   "|---|---|---|---|---|---|---|---|"]
         for row, name in ordered(planning):
@@ -166,18 +166,20 @@ def _diagnostics_table(out: Path) -> list[str]:
             means = [np.mean([r[key] for r in runs]) for key in
                      ("plan_next_obs_mse", "plan_action_mse", "inverse_on_data_mse")]
             oracle = [r["plan_with_encoder_z"] for r in runs if "plan_with_encoder_z" in r]
-            encoder_z = (" / ".join(f"{np.mean([r[k] for r in oracle]):.4f}" for k in ("next_obs_mse", "action_mse"))
-                         + ("" if len(oracle) == len(runs) else f" ({len(oracle)} runs)")) if oracle else "–"
+            encoder_z = "–"
+            if oracle:
+                encoder_z = " / ".join(f"{np.mean([r[k] for r in oracle]):.4f}" for k in ("next_obs_mse", "action_mse"))
+                encoder_z += "" if len(oracle) == len(runs) else f" ({len(oracle)} runs)"
             lines.append(f"| {row} | {name} | {len(runs)} | {eps} | " + " | ".join(f"{m:.4f}" for m in means)
                          + f" | {encoder_z} |")
         lines += ["", "Planning diagnostics (`futuredd_agent.diagnostics.planning_diagnostics`) on 256 training "
-                  "windows per run, planning (EMA) networks, normalized units, averaged over runs; the plans' history rows "
-                  "hold the prior's z, as planning has, and in the last column the encoder's, which has seen the "
+                  "windows per run, planning (EMA) networks, normalized units, averaged over runs; the plans' history "
+                  "rows hold the prior's z, as planning has, and in the last column the encoder's, which has seen the "
                   "future (the prior gap's cost; – where no history z is in-painted).", ""]
     if not stats:
         return lines
-    lines += ["| dataset | configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, z from "
-              "encoder / prior / zeros |", "|---|---|---|---|---|---|"]
+    lines += ["| dataset | configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, "
+              "z from encoder / prior / zeros |", "|---|---|---|---|---|---|"]
     for row, name in ordered(stats):
         runs = stats[row, name]
         kl = np.mean([r["kl_standard"] for r in runs])

@@ -23,7 +23,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import pomdp_envs
 from futuredd_agent import FutureDD
-from futuredd_agent.checkpoint import AGENT_JSON, TRAINER_JSON, TRAINER_WEIGHTS, WEIGHTS
+from futuredd_agent.checkpoint import AGENT_JSON, FORMAT_VERSION, TRAINER_JSON, TRAINER_WEIGHTS, WEIGHTS
 
 HERE = Path(__file__).parent
 
@@ -170,6 +170,18 @@ def test_load_errors_are_clear(trained, tmp_path):
     (tmp_path / "d" / AGENT_JSON).write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="does not match the model"):
         FutureDD.load(tmp_path / "d")
+    for name, edit, message in (("e", {"format_version": FORMAT_VERSION + 1}, "has format version"),
+                                ("f", {"format_version": None}, "has format version None"),
+                                ("g", None, "corrupt or not a saved FutureDD agent")):
+        trained.save(tmp_path / name)
+        meta = json.loads((tmp_path / name / AGENT_JSON).read_text())
+        if edit is None:
+            del meta["format_version"]
+        else:
+            meta.update(edit)
+        (tmp_path / name / AGENT_JSON).write_text(json.dumps(meta))
+        with pytest.raises(ValueError, match=message):
+            FutureDD.load(tmp_path / name)
 
 
 @pytest.mark.parametrize(
