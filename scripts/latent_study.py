@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarking.methods import DIFFUSION_METHODS
 from benchmarking.report import format_cell, load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
@@ -68,6 +69,8 @@ CONFIGS: dict[str, tuple[str, str]] = {
     "dd_invhist": ("dd", "inverse_history=3"),
     "fdd_obs_noinvz_invhist_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,inverse_history=3,"
                                                 "beta=0.01"),
+    # Behaviour cloning at the same gradient steps and episodes: the issue's floor on medium-expert.
+    "bc": ("bc", ""),
 }
 BASELINE = "dd"
 
@@ -103,6 +106,12 @@ def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
     if agent.config.uses_latent:
         record["latent"] = latent_diagnostics(agent, data)
     write_json(path, record)
+
+
+def diagnosable(specs: list[RunSpec], out: Path, agents: Path) -> list[RunSpec]:
+    """The finished diffusion runs with a saved agent: the diagnostics read a FutureDD (or DD) agent."""
+    return [s for s in specs
+            if s.method in DIFFUSION_METHODS and s.result_path(out).exists() and (agents / s.run_id).exists()]
 
 
 def table(out: Path) -> str:
@@ -220,7 +229,7 @@ def main(argv=None) -> None:
                                 model_dirs={s.run_id: agents / s.run_id for s in specs})
             print(f"{len(outcome.completed)} runs done, {len(outcome.skipped)} skipped, {len(outcome.failed)} "
                   f"failed", flush=True)
-        done = [s for s in specs if s.result_path(out).exists() and (agents / s.run_id).exists()]
+        done = diagnosable(specs, out, agents)
         with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as pool:
             for future in [pool.submit(diagnose, s, out, agents, args.root) for s in done]:
                 future.result()

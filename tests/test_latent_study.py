@@ -35,3 +35,15 @@ def test_the_table_keeps_each_datasets_scores_and_diagnostics_apart(tmp_path):
     assert "| hopper-medium (D2) | dd | 2 | 0.1000 | 0.1000 |" in text  # not pooled with medium-expert's 0.5
     assert "| hopper-medium-expert (D2) | dd | 2 | 0.1000 | 0.5000 |" in text
     assert "| hopper-medium (D2) | futuredd | 1 | 0.1000 | 0.2000 | 0.0000 | 0.0000 | – |" in text
+
+
+def test_only_finished_diffusion_runs_with_a_saved_agent_are_diagnosed(tmp_path):
+    agents = tmp_path / "agents"
+    specs = {name: latent_study.spec_of(name, "Hopper", "medium-expert", "D2", 0, steps=10, episodes=2)
+             for name in ("dd", "futuredd", "bc", "fdd_lw01")}
+    for name in ("dd", "futuredd", "bc"):
+        write_run(tmp_path, name, "medium-expert", 0, 1.0, next_obs_mse=0.0)
+    for name in ("dd", "bc", "fdd_lw01"):
+        (agents / specs[name].run_id).mkdir(parents=True)
+    # futuredd has no agent, fdd_lw01 no result, and BC is no diffusion agent
+    assert latent_study.diagnosable(list(specs.values()), tmp_path, agents) == [specs["dd"]]
