@@ -224,7 +224,12 @@ def preset_differences(preset: str = "cpu", reference: str = "paper") -> list[tu
     return [(name, theirs[name], ours[name]) for name in ours if ours[name] != theirs[name]]
 
 
+def preset_differences_table(preset: str = "cpu", reference: str = "paper") -> str:
+    """``preset_differences`` as the README's markdown table."""
+    lines = [f"| field | {reference} | {preset} |", "|---|---|---|"]
+    lines += [f"| `{name}` | {theirs} | {ours} |" for name, theirs, ours in preset_differences(preset, reference)]
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":  # python -m futuredd_agent.config: how the cpu preset departs from the paper's
-    print("| field | paper | cpu |\n|---|---|---|")
-    for name, paper, cpu in preset_differences():
-        print(f"| `{name}` | {paper} | {cpu} |")
+    print(preset_differences_table())

@@ -1,5 +1,7 @@
 """FutureDD's parts: KL, guidance, schedule, in-painting, windows and presets."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -222,3 +224,11 @@ def test_preset_differences_list_every_field_where_cpu_departs_from_paper():
     assert "guidance_weight" not in differences  # the same in both
     for name, (paper, cpu) in differences.items():
         assert make_config("paper").to_dict()[name] == paper and make_config("cpu").to_dict()[name] == cpu
+
+
+def test_the_readme_lists_how_cpu_departs_from_paper_as_the_presets_say():
+    from futuredd_agent.config import preset_differences_table
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    indented = "\n".join("  " + line for line in preset_differences_table().splitlines())
+    assert indented in readme, "README's cpu-vs-paper table is stale: paste `python -m futuredd_agent.config`"
