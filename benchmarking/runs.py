@@ -45,6 +45,8 @@ class RunSpec:
     # FutureDD config overrides on top of the preset, as "key=value,key=value" (values in JSON), e.g.
     # "latent_inpaint=\"obs\",beta=0.01"; part of the run id. Empty for the baselines.
     config: str = ""
+    # The version of the task's datasets (``offline_data.checkpoints.dataset_version``); in the run id past 0.
+    dataset_version: int = 0
 
     def __post_init__(self):
         offline = check_method(self.method).offline
@@ -59,6 +61,9 @@ class RunSpec:
             raise ValueError(f"config overrides are for {', '.join(DIFFUSION_METHODS)}, not {self.method}")
         if self.method in DIFFUSION_METHODS:
             make_config(self.preset, self.method, **self.overrides())  # an unknown key or a bad value raises now
+        if self.dataset_version < 0 or (not offline and self.dataset_version):
+            raise ValueError(f"dataset_version is a dataset's version, 0 or more, and 0 for online methods; "
+                             f"got {self.dataset_version}")
         if self.steps < 1 or self.eval_episodes < 1:
             raise ValueError(f"steps and eval_episodes must be positive; got {self.steps}, {self.eval_episodes}")
 
@@ -66,7 +71,7 @@ class RunSpec:
     def dataset_id(self) -> str:
         from offline_data.collect import dataset_id
 
-        return dataset_id(self.task, self.kind)
+        return dataset_id(self.task, self.kind, self.dataset_version)
 
     @property
     def env_id(self) -> str:
@@ -74,8 +79,12 @@ class RunSpec:
 
     @property
     def row(self) -> str:
-        """The table row: dataset and mask, e.g. ``hopper-medium-replay (D2)``."""
-        return f"{self.task.lower()}-{self.kind} ({self.mask})"
+        """The table row: dataset and mask, e.g. ``hopper-medium-replay (D2)``, ``hopper-medium-v1 (D2)``."""
+        return f"{self._dataset} ({self.mask})"
+
+    @property
+    def _dataset(self) -> str:
+        return f"{self.task.lower()}-{self.kind}" + (f"-v{self.dataset_version}" if self.dataset_version else "")
 
     def overrides(self) -> dict[str, Any]:
         """``config`` as keyword arguments of FutureDD."""
@@ -84,7 +93,7 @@ class RunSpec:
     @property
     def run_id(self) -> str:
         method = f"{self.method}[{self.config}]" if self.config else self.method
-        return f"{self.task.lower()}-{self.kind}-{self.mask}/{method}/seed{self.seed}"
+        return f"{self._dataset}-{self.mask}/{method}/seed{self.seed}"
 
     @property
     def episode_seed(self) -> int:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from offline_data.checkpoints import dataset_version, task_selection
 from offline_data.collect import collect_kind, dataset_id, default_steps, segments, source_env_id
 from offline_data.minari_write import check_absent, datasets_root, write_dataset
 from offline_data.references import normalized_score, reference_scores
@@ -26,45 +27,52 @@ class BuiltDataset:
     megabytes: float  # on disk
 
 
-def describe(task: str, kind: str, steps: int) -> str:
-    parts = ", ".join(f"{s.name} {100 * s.share:.1f}%" for s in segments(task, kind))
+def describe(task: str, kind: str, steps: int, version: int | None = None) -> str:
+    parts = ", ".join(f"{s.name} {100 * s.share:.1f}%" for s in segments(task, kind, version))
     return (f"{task} {kind}, about {steps} steps of complete episodes of the full-state {source_env_id(task)}, "
             f"by offline_data (D4RL's recipe). Acting: {parts}.")
 
 
-def check_ids_absent(tasks: Sequence[str], kinds: Sequence[str], root: Path, force: bool) -> None:
-    """Every id of ``tasks`` x ``kinds`` before anything is collected: an existing one is a
-    ``FileExistsError`` unless ``force``."""
+def check_ids_absent(tasks: Sequence[str], kinds: Sequence[str], root: Path, force: bool,
+                     version: int | None = None) -> None:
+    """Every id of ``tasks`` x ``kinds`` (at dataset ``version``; None: each task's current one) before anything
+    is collected: an existing one is a ``FileExistsError`` unless ``force``."""
     for task in tasks:
+        if version is not None:
+            task_selection(task, version)  # an unknown version is an error before anything is collected
         for kind in kinds:
-            check_absent(dataset_id(task, kind), root, force)
+            check_absent(dataset_id(task, kind, dataset_version(task) if version is None else version), root, force)
 
 
 def build_datasets(task: str, kinds: Sequence[str], steps: int | None = None, *, d4rl_sizes: bool = False,
                    root: str | Path | None = None, force: bool = False, num_envs: int = 16, seed: int = 0,
-                   vector_mode: str = "sync", workers: int = 1, progress: bool = True) -> list[BuiltDataset]:
-    """Collect each kind and write it as ``pomdp/<task>/<kind>-v0`` under ``root``.
+                   vector_mode: str = "sync", workers: int = 1, progress: bool = True,
+                   version: int | None = None) -> list[BuiltDataset]:
+    """Collect each kind and write it as ``pomdp/<task>/<kind>-v<version>`` under ``root``, from the checkpoints
+    of that dataset version (None: the task's current one, ``checkpoints.dataset_version``).
 
     Every id is checked first (``check_ids_absent``). medium-expert reuses the medium and
     expert episodes of this call when their sizes match (the same episodes by design).
     """
     root = datasets_root(root)
-    check_ids_absent([task], kinds, root, force)
+    version = dataset_version(task) if version is None else version
+    check_ids_absent([task], kinds, root, force, version)
     low, high = reference_scores(task)
     built, kept = [], {}
     for kind in kinds:
-        name, n_steps = dataset_id(task, kind), default_steps(task, kind, steps, d4rl_sizes)
+        name, n_steps = dataset_id(task, kind, version), default_steps(task, kind, steps, d4rl_sizes, version)
         start = time.perf_counter()
         halves = [kept.get((k, n_steps // 2)) for k in ("medium", "expert")]
         if kind == "medium-expert" and all(h is not None for h in halves):
             episodes = halves[0] + halves[1]
         else:
             episodes = collect_kind(task, kind, n_steps, num_envs, seed, vector_mode, progress=progress,
-                                    workers=workers)
+                                    workers=workers, version=version)
         if kind in ("medium", "expert"):
             kept[(kind, n_steps)] = episodes
         write_dataset(name, episodes, source_env_id(task), ref_scores=(low, high), root=root, force=force,
-                      algorithm_name=f"SB3 SAC checkpoints ({kind})", description=describe(task, kind, n_steps))
+                      algorithm_name=f"SB3 SAC checkpoints ({kind})",
+                      description=describe(task, kind, n_steps, version))
         mean_return = float(np.mean([ep.episode_return for ep in episodes]))
         seconds = time.perf_counter() - start
         size = sum(f.stat().st_size for f in (root / name).rglob("*") if f.is_file()) / 1e6

@@ -7,6 +7,10 @@
   checkpoints up to the first that reaches a third, the one whose return is closest to it
   (SAC's returns can jump past a third between two checkpoints);
 - medium-replay: every checkpoint from the start of training up to medium.
+
+A task's datasets are versioned by this selection (``pomdp/<task>/<kind>-v<N>``): an export that chooses other
+checkpoints makes a new dataset version and keeps the earlier selections in the manifest, so that an earlier
+version's datasets, and every result measured on them, can still be collected again.
 """
 
 from __future__ import annotations
@@ -38,17 +42,58 @@ def shipped_manifest() -> dict:
     return json.loads(MANIFEST.read_text()) if MANIFEST.exists() else {}
 
 
+SELECTION = ("medium", "expert", "medium_replay")
+
+
+def dataset_version(task: str, manifest: dict | None = None) -> int:
+    """The version of ``task``'s datasets that its current selection of checkpoints makes (0 for a task with no
+    shipped checkpoints: its datasets, if any, were made elsewhere)."""
+    manifest = shipped_manifest() if manifest is None else manifest
+    return int(manifest.get(task, {}).get("dataset_version", 0))
+
+
+def task_selection(task: str, version: int | None = None, manifest: dict | None = None) -> dict:
+    """The checkpoints (``medium``, ``expert``, ``medium_replay``) of ``task``'s dataset ``version``
+    (None: the current one)."""
+    manifest = shipped_manifest() if manifest is None else manifest
+    if task not in manifest:
+        raise ValueError(f"no shipped checkpoints for {task!r} (have: {sorted(manifest)}); "
+                         f"train and export them with scripts/train_behavior.py")
+    current = dataset_version(task, manifest)
+    if version is None or version == current:
+        return {k: manifest[task][k] for k in SELECTION}
+    earlier = manifest[task].get("earlier", {})
+    if str(version) not in earlier:
+        known = sorted([current, *map(int, earlier)])
+        raise ValueError(f"{task} has no dataset version {version}; the shipped manifest has {known}")
+    return earlier[str(version)]
+
+
+def _files(selection: dict) -> list[str]:
+    return [selection["medium"]["file"], selection["expert"]["file"], *(r["file"] for r in selection["medium_replay"])]
+
+
 def update_shipped_manifest(task: str, chosen: dict) -> None:
+    """Ship ``chosen``. Other checkpoints than the current selection's are a new dataset version; the
+    current selection is kept under ``earlier``."""
     manifest = shipped_manifest()
 
     def shipped(record: CheckpointRecord) -> dict:
         return {**asdict(record), "file": f"{task}/{Path(record.file).name}"}
 
-    manifest[task] = {
+    selection = {
         "medium": shipped(chosen["medium"]),
         "expert": shipped(chosen["expert"]),
         "medium_replay": [shipped(r) for r in chosen["medium_replay"]],
     }
+    entry = {**selection, "dataset_version": 0}
+    if task in manifest:
+        version, earlier = dataset_version(task, manifest), dict(manifest[task].get("earlier", {}))
+        if _files(selection) != _files(manifest[task]):
+            earlier[str(version)] = task_selection(task, version, manifest)
+            version += 1
+        entry = {**selection, "dataset_version": version, **({"earlier": earlier} if earlier else {})}
+    manifest[task] = entry
     write_json(MANIFEST, manifest)
 
 

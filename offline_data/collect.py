@@ -33,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 
 from offline_data import source_env_id
-from offline_data.checkpoints import SHIPPED_DIR, shipped_manifest
+from offline_data.checkpoints import SHIPPED_DIR, task_selection
 from offline_data.rollout import Episode, Policy, RandomPolicy, collect_episodes, episode_seeds, make_vector_env
 
 KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
@@ -96,14 +96,6 @@ class Segment:
     deterministic: bool
 
 
-def _task_manifest(task: str) -> dict:
-    manifest = shipped_manifest()
-    if task not in manifest:
-        raise ValueError(f"no shipped checkpoints for {task!r} (have: {sorted(manifest)}); "
-                         f"train and export them with scripts/train_behavior.py")
-    return manifest[task]
-
-
 def learning_starts() -> int:
     from offline_data.behavior import SAC_KWARGS
 
@@ -125,22 +117,23 @@ def medium_replay_segments(records: list[dict], warmup: int) -> list[Segment]:
     return [s for s in segments if s.share > 0]
 
 
-def segments(task: str, kind: str) -> list[Segment]:
+def segments(task: str, kind: str, version: int | None = None) -> list[Segment]:
+    """The parts of ``task``'s ``kind`` dataset of ``version`` (None: the current dataset version)."""
     check_kind(kind)
     if kind == "random":
         return [Segment("random", 1.0, None, False)]
     if kind == "medium-replay":
-        return medium_replay_segments(_task_manifest(task)["medium_replay"], learning_starts())
+        return medium_replay_segments(task_selection(task, version)["medium_replay"], learning_starts())
     if kind == "medium-expert":
-        return [s for k in ("medium", "expert") for s in segments(task, k)]
-    return [Segment(kind, 1.0, SHIPPED_DIR / _task_manifest(task)[kind]["file"], True)]
+        return [s for k in ("medium", "expert") for s in segments(task, k, version)]
+    return [Segment(kind, 1.0, SHIPPED_DIR / task_selection(task, version)[kind]["file"], True)]
 
 
-def default_steps(task: str, kind: str, steps: int | None, d4rl_sizes: bool) -> int:
+def default_steps(task: str, kind: str, steps: int | None, d4rl_sizes: bool, version: int | None = None) -> int:
     """Steps of one dataset: ``steps``, or D4RL's size; medium-expert holds two datasets' worth."""
     if d4rl_sizes:
         if kind == "medium-replay":
-            return int(_task_manifest(task)["medium"]["steps"])
+            return int(task_selection(task, version)["medium"]["steps"])
         return D4RL_STEPS[kind]
     steps = DEFAULT_STEPS if steps is None else steps
     return 2 * steps if kind == "medium-expert" else steps
@@ -166,8 +159,10 @@ def one_torch_thread() -> Iterator[None]:
 
 
 def collect_kind(task: str, kind: str, steps: int, num_envs: int = 16, seed: int = 0, mode: str = "sync",
-                 progress: bool = True, max_episode_steps: int | None = None, workers: int = 1) -> list[Episode]:
-    """The episodes of one dataset kind, about ``steps`` steps in all (see ``collect_episodes``).
+                 progress: bool = True, max_episode_steps: int | None = None, workers: int = 1,
+                 version: int | None = None) -> list[Episode]:
+    """The episodes of one dataset kind, about ``steps`` steps in all (see ``collect_episodes``), from the
+    checkpoints of dataset ``version`` (None: the current one).
 
     medium-expert collects medium and expert with their own seeds, so that its
     episodes are exactly those of the medium and expert datasets of half its size.
@@ -178,17 +173,18 @@ def collect_kind(task: str, kind: str, steps: int, num_envs: int = 16, seed: int
     if kind == "medium-expert":
         return [ep for k in ("medium", "expert")
                 for ep in collect_kind(task, k, steps // 2, num_envs, seed, mode, progress, max_episode_steps,
-                                       workers)]
+                                       workers, version)]
     if workers < 1:
         raise ValueError(f"workers must be positive; got {workers}")
     if workers == 1:
-        return _collect(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps)
-    return _collect_in_processes(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps, workers)
+        return _collect(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps, version=version)
+    return _collect_in_processes(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps, workers,
+                                 version)
 
 
 def _collect(task: str, kind: str, steps: int, num_envs: int, seed: int, mode: str, progress,
-             max_episode_steps: int | None, part: int | None = None) -> list[Episode]:
-    parts = segments(task, kind)
+             max_episode_steps: int | None, part: int | None = None, version: int | None = None) -> list[Episode]:
+    parts = segments(task, kind, version)
     envs = make_vector_env(source_env_id(task), num_envs, mode, max_episode_steps)
     with closing(envs), one_torch_thread():
         episodes: list[Episode] = []
@@ -235,12 +231,12 @@ def _count(new: int) -> None:
         _steps_done.value += new
 
 
-def _collect_part(task, kind, steps, num_envs, seed, mode, max_episode_steps, part) -> list[Episode]:
-    return _collect(task, kind, steps, num_envs, seed, mode, _count, max_episode_steps, part)
+def _collect_part(task, kind, steps, num_envs, seed, mode, max_episode_steps, part, version) -> list[Episode]:
+    return _collect(task, kind, steps, num_envs, seed, mode, _count, max_episode_steps, part, version)
 
 
 def _collect_in_processes(task, kind, steps, num_envs, seed, mode, progress, max_episode_steps,
-                          workers) -> list[Episode]:
+                          workers, version=None) -> list[Episode]:
     """One process per worker, episodes in part order.
 
     Workers are forked where the OS allows, which saves each one re-importing torch, SB3 and MuJoCo (seconds).
@@ -257,7 +253,7 @@ def _collect_in_processes(task, kind, steps, num_envs, seed, mode, progress, max
     context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     counter = context.Value("q", 0)
     share, envs_each = -(-steps // workers), max(1, num_envs // workers)
-    jobs = [(task, kind, share, envs_each, seed, mode, max_episode_steps, part) for part in range(workers)]
+    jobs = [(task, kind, share, envs_each, seed, mode, max_episode_steps, part, version) for part in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(counter,)) as pool, \
             tqdm(total=share * workers, desc=f"{task} {kind} ({workers} processes)", unit="step",
                  disable=not progress, smoothing=0.05) as bar:

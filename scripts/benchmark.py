@@ -44,6 +44,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", default="runs/benchmark", help="results directory (one JSON per run)")
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--collect-missing", action="store_true", help="collect absent datasets first")
+    parser.add_argument("--dataset-version", type=int, default=None,
+                        help="the datasets' version, pomdp/<task>/<kind>-v<N> (default: each task's current one)")
     parser.add_argument("--backend", default="local", choices=BACKENDS)
     parser.add_argument("--workers", type=int, default=2, help="runs at once (local processes or Ray CPUs)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
@@ -61,10 +63,15 @@ def specs_from(args: argparse.Namespace) -> list[RunSpec]:
     use no dataset: one run per task and seed, in a row of their own."""
     offline = [m for m in args.methods if METHODS[m].offline]
     online = [m for m in args.methods if not METHODS[m].offline]
+    from offline_data.checkpoints import dataset_version
+
+    versions = {task: dataset_version(task) if args.dataset_version is None else args.dataset_version
+                for task in args.tasks if offline}
     specs = []
     for seed in args.seeds:
         for task in args.tasks:
-            specs += [RunSpec(m, task, kind, args.mask, seed, args.steps, args.episodes, args.preset)
+            specs += [RunSpec(m, task, kind, args.mask, seed, args.steps, args.episodes, args.preset,
+                              dataset_version=versions[task])
                       for kind in args.kinds for m in offline]
             specs += [RunSpec(m, task, ONLINE, args.mask, seed, args.online_steps, args.episodes, args.preset)
                       for m in online]
@@ -75,7 +82,7 @@ def collect_missing(specs: list[RunSpec], root) -> None:
     from offline_data.build import build_datasets, format_built
     from offline_data.minari_write import check_absent
 
-    wanted: dict[str, list[str]] = {}
+    wanted: dict[tuple[str, int], list[str]] = {}
     for spec in specs:
         if not METHODS[spec.method].offline:
             continue
@@ -83,11 +90,11 @@ def collect_missing(specs: list[RunSpec], root) -> None:
             check_absent(spec.dataset_id, root, force=False)
         except FileExistsError:
             continue
-        kinds = wanted.setdefault(spec.task, [])
+        kinds = wanted.setdefault((spec.task, spec.dataset_version), [])
         if spec.kind not in kinds:
             kinds.append(spec.kind)
-    for task, kinds in wanted.items():
-        print(format_built(build_datasets(task, kinds, root=root)))
+    for (task, version), kinds in wanted.items():
+        print(format_built(build_datasets(task, kinds, root=root, version=version)))
 
 
 def render(out: Path) -> str:

@@ -5,7 +5,8 @@
     python scripts/collect_datasets.py --task Hopper --kinds medium expert --steps 100000 --force
     python scripts/collect_datasets.py --task Hopper --d4rl-sizes --root /data/minari
 
-Ids are pomdp/<task>/<kind>-v0; the root is --root, else $MINARI_DATASETS_PATH,
+Ids are pomdp/<task>/<kind>-v<N>, N the task's dataset version: the shipped manifest's current
+selection of checkpoints unless --version names an earlier one. The root is --root, else $MINARI_DATASETS_PATH,
 else Minari's default. See offline_data/collect.py for what each kind holds.
 """
 
@@ -34,6 +35,8 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=int, default=1,
                         help="collection processes (one per core); the episodes depend on this number")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--version", type=int, default=None,
+                        help="dataset version: its checkpoints and id suffix (default: each task's current one)")
     parser.add_argument("--root", default=None, help="datasets root (default: $MINARI_DATASETS_PATH or ~/.minari)")
     parser.add_argument("--force", action="store_true", help="replace datasets that already exist")
     parser.add_argument("--no-progress", action="store_true")
@@ -43,12 +46,13 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     root = datasets_root(args.root)
     try:  # every task's ids first: a clash is found before anything is collected
-        check_ids_absent(args.tasks, args.kinds, root, args.force)
-    except FileExistsError as err:
+        check_ids_absent(args.tasks, args.kinds, root, args.force, args.version)
+    except (FileExistsError, ValueError) as err:
         parser.error(str(err))
     built = [dataset for task in args.tasks for dataset in build_datasets(
         task, args.kinds, args.steps, d4rl_sizes=args.d4rl_sizes, root=root, force=args.force, num_envs=args.num_envs,
-        seed=args.seed, vector_mode=args.vector_mode, workers=args.workers, progress=not args.no_progress)]
+        seed=args.seed, vector_mode=args.vector_mode, workers=args.workers, progress=not args.no_progress,
+        version=args.version)]
     print(f"\nroot: {root}")
     print(format_built(built))
 

@@ -28,6 +28,7 @@ from benchmarking.report import bar_chart, load_results, markdown_table
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.build import build_datasets, format_built
+from offline_data.checkpoints import dataset_version
 from pomdp_envs.cli import HelpFormatter
 
 TASK, KIND, MASK = "Hopper", "medium-expert", "D2"
@@ -61,8 +62,9 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     print(f"[2/3] training {', '.join(METHODS)} for {train_steps} gradient steps each, then evaluating "
           f"{episodes} episode(s) on pomdp_envs/{TASK}-{MASK}-v0")
-    specs = [RunSpec(m, TASK, KIND, MASK, seed=0, steps=train_steps, eval_episodes=episodes, max_episode_steps=limit)
-             for m in METHODS]
+    version = dataset_version(TASK)  # the version build_datasets collected
+    specs = [RunSpec(m, TASK, KIND, MASK, seed=0, steps=train_steps, eval_episodes=episodes, max_episode_steps=limit,
+                     dataset_version=version) for m in METHODS]
     model_dirs = {spec.run_id: agents / spec.method for spec in specs}
     outcome = run_sweep(specs, results, root, workers=args.workers, progress=not args.no_progress,
                         model_dirs=model_dirs)
