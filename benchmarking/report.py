@@ -48,7 +48,8 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
     for record in records:
         spec = record["spec"]
         row = RunSpec(**spec).row
-        row_keys[row] = (spec["task"], KIND_ORDER.get(spec["kind"], len(KIND_ORDER)), spec["kind"], spec["mask"])
+        row_keys[row] = (spec["task"], KIND_ORDER.get(spec["kind"], len(KIND_ORDER)), spec["kind"],
+                         spec.get("dataset_version", 0), spec["mask"])
         cells[(row, spec["method"])].append(record["scores"]["mean_normalized"])
     methods = [m for m in METHODS if any(method == m for _, method in cells)]
     return sorted(row_keys, key=row_keys.get), methods, cells
@@ -108,7 +109,7 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
     for record in records:
         spec = RunSpec(**record["spec"])
         if spec.kind != ONLINE:
-            by_dataset.setdefault(f"{spec.task.lower()}-{spec.kind}", {})[spec.mask] = spec.row
+            by_dataset.setdefault(spec.dataset, {})[spec.mask] = spec.row
     others = [m for m in methods if m != reference]
     lines = [f"| dataset | {METHODS[reference].label} on {full} | {METHODS[reference].label} on {partial} | gap | "
              + " | ".join(f"share closed: {METHODS[m].label}" for m in others) + " |",

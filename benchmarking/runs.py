@@ -16,7 +16,7 @@ import shutil
 import subprocess
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -80,10 +80,11 @@ class RunSpec:
     @property
     def row(self) -> str:
         """The table row: dataset and mask, e.g. ``hopper-medium-replay (D2)``, ``hopper-medium-v1 (D2)``."""
-        return f"{self._dataset} ({self.mask})"
+        return f"{self.dataset} ({self.mask})"
 
     @property
-    def _dataset(self) -> str:
+    def dataset(self) -> str:
+        """The task and dataset, e.g. ``hopper-medium``, ``hopper-medium-v1`` past version 0."""
         return f"{self.task.lower()}-{self.kind}" + (f"-v{self.dataset_version}" if self.dataset_version else "")
 
     def overrides(self) -> dict[str, Any]:
@@ -93,7 +94,7 @@ class RunSpec:
     @property
     def run_id(self) -> str:
         method = f"{self.method}[{self.config}]" if self.config else self.method
-        return f"{self._dataset}-{self.mask}/{method}/seed{self.seed}"
+        return f"{self.dataset}-{self.mask}/{method}/seed{self.seed}"
 
     @property
     def episode_seed(self) -> int:
@@ -117,8 +118,8 @@ def finished(spec: RunSpec, results_dir: str | Path) -> bool:
     if not path.exists():
         return False
     saved = read_json(path).get("spec")
-    if isinstance(saved, dict):
-        saved = {"config": "", **saved}  # results written before specs had config overrides
+    if isinstance(saved, dict):  # a result written before a field existed has that field's default
+        saved = {**{f.name: f.default for f in fields(RunSpec) if f.default is not MISSING}, **saved}
     if saved != asdict(spec):
         raise ValueError(f"{path} holds a result of another configuration ({saved}); expected {asdict(spec)}. "
                          f"Use another results directory, or delete the file to rerun it")

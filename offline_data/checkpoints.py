@@ -15,6 +15,7 @@ version's datasets, and every result measured on them, can still be collected ag
 
 from __future__ import annotations
 
+import filecmp
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -71,6 +72,23 @@ def task_selection(task: str, version: int | None = None, manifest: dict | None 
 
 def _files(selection: dict) -> list[str]:
     return [selection["medium"]["file"], selection["expert"]["file"], *(r["file"] for r in selection["medium_replay"])]
+
+
+def check_versions_unchanged(task: str, sources: dict[str, Path]) -> None:
+    """Refuse to overwrite a shipped checkpoint that a dataset version acts with by other bytes (a retrain that
+    came out otherwise): that version's datasets would change under its id. ``sources``: shipped file name
+    (``step_*.safetensors``) -> the file an export would copy there."""
+    manifest = shipped_manifest()
+    if task not in manifest:
+        return
+    selections = [manifest[task], *manifest[task].get("earlier", {}).values()]
+    used = {file for selection in selections for file in _files(selection)}
+    changed = [name for name, source in sorted(sources.items())
+               if f"{task}/{name}" in used and (SHIPPED_DIR / task / name).exists()
+               and not filecmp.cmp(source, SHIPPED_DIR / task / name, shallow=False)]
+    if changed:
+        raise ValueError(f"exporting would change {task}'s shipped checkpoints {changed}, which its dataset versions "
+                         f"act with; export this run as another task's, or restore the run that made them")
 
 
 def update_shipped_manifest(task: str, chosen: dict) -> None:

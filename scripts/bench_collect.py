@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from offline_data.checkpoints import dataset_version
 from offline_data.collect import ActorPolicy, collect_kind, dataset_id, segments, source_env_id
 from offline_data.minari_write import minari_root, write_dataset
 from offline_data.references import reference_scores
@@ -58,10 +59,12 @@ def bench_minari(task: str, kind: str, steps: int, seed: int, root: Path) -> dic
 def bench_ours(task: str, kind: str, steps: int, seed: int, num_envs: int, mode: str, root: Path,
                workers: int = 1) -> tuple[dict, list]:
     start = time.perf_counter()
+    version = dataset_version(task)
     episodes = collect_kind(task, kind, steps, num_envs=num_envs, seed=seed, mode=mode, progress=False,
-                            workers=workers)
+                            workers=workers, version=version)
     collected = time.perf_counter()
-    write_dataset(dataset_id(task, kind), episodes, source_env_id(task), ref_scores=reference_scores(task), root=root)
+    write_dataset(dataset_id(task, kind, version), episodes, source_env_id(task), ref_scores=reference_scores(task),
+                  root=root)
     written = time.perf_counter()
     return {"steps": int(sum(e.steps for e in episodes)), "episodes": len(episodes),
             "collect_s": collected - start, "write_s": written - collected}, episodes

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarking.report import load_results
-from benchmarking.runs import DIFFUSION_METHODS
+from benchmarking.runs import DIFFUSION_METHODS, RunSpec
 from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter
 
@@ -33,7 +33,7 @@ def best_runs(records: list[dict], kinds, methods) -> dict[str, tuple[dict, list
     for record in records:
         spec = record["spec"]
         if spec["kind"] in kinds and spec["method"] in methods and not spec.get("config"):
-            name = f"{spec['task'].lower()}-{spec['kind']}-{spec['mask']}-{spec['method']}"
+            name = f"{RunSpec(**spec).dataset}-{spec['mask']}-{spec['method']}"
             cells.setdefault(name, []).append(record)
     return {name: (max(runs, key=lambda r: (r["scores"]["mean_normalized"], -r["spec"]["seed"])),
                    [r["scores"]["mean_normalized"] for r in sorted(runs, key=lambda r: r["spec"]["seed"])])

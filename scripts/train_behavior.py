@@ -34,7 +34,13 @@ from offline_data.behavior import (
     read_manifest,
     refill_replay_buffer,
 )
-from offline_data.checkpoints import SHIPPED_DIR, markdown_table, select_checkpoints, update_shipped_manifest
+from offline_data.checkpoints import (
+    SHIPPED_DIR,
+    check_versions_unchanged,
+    markdown_table,
+    select_checkpoints,
+    update_shipped_manifest,
+)
 from offline_data.safe_io import recover
 from pomdp_envs.cli import HelpFormatter
 
@@ -77,6 +83,7 @@ def export(args) -> None:
     records = read_manifest(run_dir / "manifest.json")
     chosen = select_checkpoints(records)
     dest = SHIPPED_DIR / args.task
+    check_versions_unchanged(args.task, {Path(r.file).name: run_dir / r.file for r in records})
     (dest / "resume").mkdir(parents=True, exist_ok=True)
     for record in records:
         shutil.copyfile(run_dir / record.file, dest / Path(record.file).name)

@@ -102,7 +102,7 @@ def tiny_hopper(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("minari")
     name = dataset_id("Hopper", "medium")
-    episodes = collect_kind("Hopper", "medium", steps=600, num_envs=2, seed=1, progress=False)
+    episodes = collect_kind("Hopper", "medium", steps=600, num_envs=2, seed=1, progress=False, version=0)
     write_dataset(name, episodes, "Hopper-v5", ref_scores=reference_scores("Hopper"), root=root)
     env_id = "pomdp_envs/Hopper-D2-v0"
     with pytest.MonkeyPatch.context() as mp:

@@ -211,9 +211,15 @@ def test_a_run_can_carry_futuredd_config_overrides():
         RunSpec("futuredd", "Hopper", "medium", "D2", 0, 10, config="latent_inpaint=z")
 
 
-def test_a_result_written_before_config_overrides_still_counts_as_finished(tmp_path):
+@pytest.mark.parametrize("absent", ["config", "dataset_version"])
+def test_a_result_written_before_a_spec_field_existed_still_counts_as_finished(tmp_path, absent):
     spec = RunSpec("dd", "Hopper", "medium", "D2", 0, 10)
-    saved = {k: v for k, v in dataclasses.asdict(spec).items() if k != "config"}
+    saved = {k: v for k, v in dataclasses.asdict(spec).items() if k != absent}
     spec.result_path(tmp_path).parent.mkdir(parents=True)
     spec.result_path(tmp_path).write_text(json.dumps({"spec": saved}))
     assert finished(spec, tmp_path)
+    other = RunSpec("dd", "Hopper", "medium", "D2", 0, 10, dataset_version=1)
+    other.result_path(tmp_path).parent.mkdir(parents=True)
+    other.result_path(tmp_path).write_text(json.dumps({"spec": saved}))  # a v0 result under a v1 name
+    with pytest.raises(ValueError, match="another configuration"):
+        finished(other, tmp_path)

@@ -2,8 +2,10 @@
 the earlier selection, so that the datasets every earlier result was measured on can be collected again."""
 
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import offline_data.checkpoints as checkpoints
@@ -85,3 +87,62 @@ def test_the_benchmark_runs_on_each_tasks_current_version_unless_told(manifest):
     assert {(s.method, s.dataset_version) for s in specs} == {("dd", 1), ("sac_online", 0)}
     specs = benchmark.specs_from(benchmark.parse_args([*args, "--dataset-version", "0"]))
     assert [s.dataset_id for s in specs if s.method == "dd"] == ["pomdp/hopper/medium-v0"]
+
+
+def test_datasets_are_collected_and_named_at_the_version_asked_for(manifest, tmp_path, monkeypatch):
+    import offline_data.build as build
+    from offline_data.rollout import Episode
+
+    checkpoints.update_shipped_manifest("Hopper", chosen(140_000, 260_000, [20_000, 140_000]))
+    checkpoints.update_shipped_manifest("Hopper", chosen(155_000, 260_000, [20_000, 140_000, 155_000]))
+    calls = []
+    episode = Episode(0, np.zeros((2, 11)), np.zeros((1, 3)), np.ones(1), np.zeros(1, bool), np.ones(1, bool))
+
+    def collect_kind(task, kind, steps, *args, version=None, **kwargs):
+        calls.append((kind, version))
+        return [episode]
+
+    monkeypatch.setattr(build, "collect_kind", collect_kind)
+    monkeypatch.setattr(build, "write_dataset", lambda name, *args, **kwargs: calls.append(name))
+    build.build_datasets("Hopper", ["medium"], 10, root=tmp_path, version=0)
+    build.build_datasets("Hopper", ["medium"], 10, root=tmp_path)
+    assert calls == [("medium", 0), "pomdp/hopper/medium-v0", ("medium", 1), "pomdp/hopper/medium-v1"]
+    with pytest.raises(ValueError, match="no dataset version 3"):
+        build.check_ids_absent(["Hopper"], ["medium"], tmp_path, force=False, version=3)
+
+
+def test_an_export_may_not_change_a_checkpoint_that_a_version_acts_with(manifest, tmp_path, monkeypatch):
+    shipped = tmp_path / "shipped"
+    (shipped / "Hopper").mkdir(parents=True)
+    monkeypatch.setattr(checkpoints, "SHIPPED_DIR", shipped)
+    checkpoints.update_shipped_manifest("Hopper", chosen(140_000, 260_000, [20_000, 140_000]))
+    checkpoints.update_shipped_manifest("Hopper", chosen(155_000, 260_000, [20_000, 140_000, 155_000]))
+    for steps in (20_000, 140_000, 155_000, 260_000, 280_000):
+        (shipped / "Hopper" / f"step_{steps:09d}.safetensors").write_bytes(b"shipped")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "same").write_bytes(b"shipped")
+    (run / "other").write_bytes(b"retrained")
+    name = "step_{:09d}.safetensors".format
+    checkpoints.check_versions_unchanged("Hopper", {name(s): run / "same" for s in (20_000, 140_000, 155_000)})
+    checkpoints.check_versions_unchanged("Hopper", {name(280_000): run / "other"})  # no version acts with it
+    with pytest.raises(ValueError, match=r"change Hopper's shipped checkpoints \['step_000140000.safetensors'\]"):
+        checkpoints.check_versions_unchanged("Hopper", {name(140_000): run / "other"})  # version 0's medium
+
+
+def test_the_gap_table_keeps_dataset_versions_apart():
+    from benchmarking.report import pomdp_gap_table
+
+    def result(mask, version, score):
+        spec = RunSpec("dd", "Hopper", "medium", mask, 0, 10, dataset_version=version)
+        return {"spec": asdict(spec), "scores": {"mean_normalized": score}}
+
+    text = pomdp_gap_table([result("F", 0, 30.0), result("D2", 0, 10.0), result("F", 1, 60.0), result("D2", 1, 20.0)])
+    assert "| hopper-medium | 30.0 (n=1) | 10.0 (n=1) | 20.0 |" in text
+    assert "| hopper-medium-v1 | 60.0 (n=1) | 20.0 (n=1) | 40.0 |" in text
+
+
+def test_the_studies_stay_on_the_datasets_they_ran_on():
+    import latent_study
+
+    assert latent_study.spec_of("futuredd", "Hopper", "medium", "D2", 0, 10, 10).dataset_version == 0
