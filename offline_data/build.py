@@ -40,8 +40,9 @@ def check_ids_absent(tasks: Sequence[str], kinds: Sequence[str], root: Path, for
     for task in tasks:
         if version is not None:
             task_selection(task, version)  # an unknown version is an error before anything is collected
+        task_version = dataset_version(task) if version is None else version
         for kind in kinds:
-            check_absent(dataset_id(task, kind, dataset_version(task) if version is None else version), root, force)
+            check_absent(dataset_id(task, kind, task_version), root, force)
 
 
 def build_datasets(task: str, kinds: Sequence[str], steps: int | None = None, *, d4rl_sizes: bool = False,

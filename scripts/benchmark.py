@@ -25,6 +25,7 @@ from benchmarking.methods import METHODS
 from benchmarking.report import bar_chart, load_results, markdown_table, pomdp_gap_table
 from benchmarking.runs import ONLINE, RunSpec
 from benchmarking.sweep import BACKENDS, run_sweep
+from offline_data.checkpoints import dataset_version
 from offline_data.collect import KINDS
 from pomdp_envs.cli import HelpFormatter
 
@@ -63,10 +64,8 @@ def specs_from(args: argparse.Namespace) -> list[RunSpec]:
     use no dataset: one run per task and seed, in a row of their own."""
     offline = [m for m in args.methods if METHODS[m].offline]
     online = [m for m in args.methods if not METHODS[m].offline]
-    from offline_data.checkpoints import dataset_version
-
     versions = {task: dataset_version(task) if args.dataset_version is None else args.dataset_version
-                for task in args.tasks if offline}
+                for task in args.tasks}
     specs = []
     for seed in args.seeds:
         for task in args.tasks:
