@@ -6,7 +6,8 @@
 - medium: D4RL's early-stopped policy at "about a third" of the expert's return: of the
   checkpoints up to the first that reaches a third, the one whose return is closest to it
   (SAC's returns can jump past a third between two checkpoints);
-- medium-replay: every checkpoint from the start of training up to medium.
+- medium-replay: every checkpoint from the start of training up to medium (with ``replay_every``, those at
+  multiples of it, and medium: a run checkpointed every 1k steps would make parts of about one episode each).
 
 A task's datasets are versioned by this selection (``pomdp/<task>/<kind>-v<N>``): an export that chooses other
 checkpoints makes a new dataset version and keeps the earlier selections in the manifest, so that an earlier
@@ -28,7 +29,9 @@ MANIFEST = SHIPPED_DIR / "manifest.json"
 MEDIUM_FRACTION = 1 / 3
 
 
-def select_checkpoints(records: list[CheckpointRecord]) -> dict:
+def select_checkpoints(records: list[CheckpointRecord], replay_every: int | None = None) -> dict:
+    if replay_every is not None and replay_every < 1:
+        raise ValueError(f"replay_every must be a positive number of env steps; got {replay_every}")
     if not records:
         raise ValueError("the run has no checkpoints yet")
     records = sorted(records, key=lambda r: r.steps)
@@ -36,7 +39,9 @@ def select_checkpoints(records: list[CheckpointRecord]) -> dict:
     target = MEDIUM_FRACTION * expert.return_mean
     first = next(i for i, r in enumerate(records) if r.return_mean >= target)
     medium = min(records[: first + 1], key=lambda r: abs(r.return_mean - target))
-    return {"expert": expert, "medium": medium, "medium_replay": [r for r in records if r.steps <= medium.steps]}
+    replay = [r for r in records if r.steps <= medium.steps
+              and (replay_every is None or r.steps % replay_every == 0 or r is medium)]
+    return {"expert": expert, "medium": medium, "medium_replay": replay}
 
 
 def shipped_manifest() -> dict:
@@ -51,6 +56,13 @@ def dataset_version(task: str, manifest: dict | None = None) -> int:
     shipped checkpoints: its datasets, if any, were made elsewhere)."""
     manifest = shipped_manifest() if manifest is None else manifest
     return int(manifest.get(task, {}).get("dataset_version", 0))
+
+
+def shipped_run_dir(task: str, manifest: dict | None = None) -> Path:
+    """Where ``task``'s current behaviour run is shipped: ``<task>/`` or, for a run exported with a name (a
+    retrain whose checkpoints would collide with an earlier run's), ``<task>/<name>/``."""
+    manifest = shipped_manifest() if manifest is None else manifest
+    return SHIPPED_DIR / manifest.get(task, {}).get("run", task)
 
 
 def task_selection(task: str, version: int | None = None, manifest: dict | None = None) -> dict:
@@ -76,8 +88,8 @@ def _files(selection: dict) -> list[str]:
 
 def check_versions_unchanged(task: str, sources: dict[str, Path]) -> None:
     """Refuse to overwrite a shipped checkpoint that a dataset version acts with by other bytes (a retrain that
-    came out otherwise): that version's datasets would change under its id. ``sources``: shipped file name
-    (``step_*.safetensors``) -> the file an export would copy there."""
+    came out otherwise): that version's datasets would change under its id. ``sources``: shipped file path under
+    ``<task>/`` (``step_*.safetensors``, ``<run>/step_*.safetensors``) -> the file an export would copy there."""
     manifest = shipped_manifest()
     if task not in manifest:
         return
@@ -91,26 +103,29 @@ def check_versions_unchanged(task: str, sources: dict[str, Path]) -> None:
                          f"act with; export this run as another task's, or restore the run that made them")
 
 
-def update_shipped_manifest(task: str, chosen: dict) -> None:
-    """Ship ``chosen``. Other checkpoints than the current selection's are a new dataset version; the
-    current selection is kept under ``earlier``."""
+def update_shipped_manifest(task: str, chosen: dict, run: str | None = None) -> None:
+    """Ship ``chosen``, the selection of a run shipped under ``<task>/`` or, named, under ``<task>/<run>/``.
+    Other checkpoints than the current selection's are a new dataset version; the current selection is kept
+    under ``earlier``."""
     manifest = shipped_manifest()
+    folder = task if run is None else f"{task}/{run}"
 
     def shipped(record: CheckpointRecord) -> dict:
-        return {**asdict(record), "file": f"{task}/{Path(record.file).name}"}
+        return {**asdict(record), "file": f"{folder}/{Path(record.file).name}"}
 
     selection = {
         "medium": shipped(chosen["medium"]),
         "expert": shipped(chosen["expert"]),
         "medium_replay": [shipped(r) for r in chosen["medium_replay"]],
     }
-    entry = {**selection, "dataset_version": 0}
+    entry = {**selection, "dataset_version": 0, **({"run": folder} if run else {})}
     if task in manifest:
         version, earlier = dataset_version(task, manifest), dict(manifest[task].get("earlier", {}))
         if _files(selection) != _files(manifest[task]):
             earlier[str(version)] = task_selection(task, version, manifest)
             version += 1
-        entry = {**selection, "dataset_version": version, **({"earlier": earlier} if earlier else {})}
+        entry = {**selection, "dataset_version": version, **({"run": folder} if run else {}),
+                 **({"earlier": earlier} if earlier else {})}
     manifest[task] = entry
     write_json(MANIFEST, manifest)
 

@@ -6,11 +6,14 @@ checkpoints that datasets are collected from.
     python scripts/train_behavior.py export --task Hopper
     python scripts/train_behavior.py table      # the shipped checkpoints, as the README's table
     python scripts/train_behavior.py merge --task Hopper --rerun runs/behavior_fine   # denser early checkpoints
+    python scripts/train_behavior.py export --task Hopper --out runs/behavior_dense --run-name dense1k \
+        --replay-every 5000   # a retrain that cannot be merged: shipped beside the earlier run
 
 ``train`` writes actors, manifest.json and a resumable state under
-runs/behavior/<task>/; ``export`` copies the actors, the run's manifest and the
-state without its replay buffer into offline_data/checkpoints/<task>/ and
-records the medium, expert and medium-replay choice in its manifest.json.
+runs/behavior/<task>/; ``export`` copies the actors that the datasets act with
+(medium, expert, medium-replay), the run's manifest and the state without its
+replay buffer into offline_data/checkpoints/<task>/ (or <task>/<run name>/) and
+records the choice in its manifest.json.
 ``train --resume`` on a machine without runs/ continues from that shipped copy,
 refilling the replay buffer with the current policy first.
 """
@@ -39,6 +42,7 @@ from offline_data.checkpoints import (
     check_versions_unchanged,
     markdown_table,
     select_checkpoints,
+    shipped_run_dir,
     update_shipped_manifest,
 )
 from offline_data.safe_io import recover
@@ -52,7 +56,7 @@ def train(args) -> None:
     if run_dir.exists() and not args.resume and read_manifest(run_dir / "manifest.json"):
         raise SystemExit(f"{run_dir} already holds a run: pass --resume to continue it, or remove it")
     model = make_sac(args.task, args.seed)
-    shipped = SHIPPED_DIR / args.task
+    shipped = shipped_run_dir(args.task)
     if args.resume and not (resume_dir / "state.json").exists() and (shipped / "resume" / "state.json").exists():
         _seed_run_from_shipped(shipped, run_dir)  # a new machine: continue from the repository's copy
     if args.resume and (resume_dir / "state.json").exists():
@@ -76,22 +80,25 @@ def _seed_run_from_shipped(shipped: Path, run_dir: Path) -> None:
 
 
 def export(args) -> None:
-    """Ship every actor (a few hundred kB each), the run's manifest and its
-    training state without the replay buffer, so that another machine can
+    """Ship the actors that the datasets act with (a few hundred kB each), the run's manifest (every
+    checkpoint's return) and its training state without the replay buffer, so that another machine can
     regenerate every dataset and resume training."""
     run_dir = Path(args.out) / args.task
     records = read_manifest(run_dir / "manifest.json")
-    chosen = select_checkpoints(records)
-    dest = SHIPPED_DIR / args.task
-    check_versions_unchanged(args.task, {Path(r.file).name: run_dir / r.file for r in records})
+    chosen = select_checkpoints(records, args.replay_every)
+    folder = Path(args.task) if args.run_name is None else Path(args.task) / args.run_name
+    dest = SHIPPED_DIR / folder
+    used = {r.steps: r for r in [chosen["medium"], chosen["expert"], *chosen["medium_replay"]]}.values()
+    check_versions_unchanged(args.task, {(folder / Path(r.file).name).relative_to(args.task).as_posix():
+                                         run_dir / r.file for r in used})
     (dest / "resume").mkdir(parents=True, exist_ok=True)
-    for record in records:
+    for record in used:
         shutil.copyfile(run_dir / record.file, dest / Path(record.file).name)
     shutil.copyfile(run_dir / "manifest.json", dest / "run_manifest.json")
     for name in ("parameters.safetensors", "state.json"):
         shutil.copyfile(run_dir / "resume" / name, dest / "resume" / name)
-    update_shipped_manifest(args.task, chosen)
-    print(f"exported {args.task}: medium at {chosen['medium'].steps} steps "
+    update_shipped_manifest(args.task, chosen, args.run_name)
+    print(f"exported {args.task} to {dest}: medium at {chosen['medium'].steps} steps "
           f"({chosen['medium'].return_mean:.0f}), expert at {chosen['expert'].steps} "
           f"({chosen['expert'].return_mean:.0f}), {len(chosen['medium_replay'])} medium-replay checkpoints")
     for name in ("medium", "expert"):
@@ -101,7 +108,7 @@ def export(args) -> None:
 def merge(args) -> None:
     """Add a rerun's denser checkpoints (same seed, e.g. ``--checkpoint-every 5000 --total-steps 60000
     --out runs/behavior_fine``) to the run, so that medium can be chosen closer to a third of expert."""
-    run_dir, shipped = Path(args.out) / args.task, SHIPPED_DIR / args.task
+    run_dir, shipped = Path(args.out) / args.task, shipped_run_dir(args.task)
     if not (run_dir / "manifest.json").exists() and (shipped / "run_manifest.json").exists():
         _seed_run_from_shipped(shipped, run_dir)  # a new machine: merge into the repository's copy of the run
     merged = merge_rerun(run_dir, Path(args.rerun) / args.task)
@@ -124,6 +131,12 @@ def main(argv=None) -> None:
     e = sub.add_parser("export", formatter_class=HelpFormatter)
     e.add_argument("--task", required=True)
     e.add_argument("--out", default="runs/behavior")
+    e.add_argument("--run-name", default=None,
+                   help="ship under offline_data/checkpoints/<task>/<name>/: for a retrain whose checkpoints "
+                        "differ from the shipped run's at the same steps")
+    e.add_argument("--replay-every", type=int, default=None,
+                   help="medium-replay acts with the checkpoints at multiples of this many env steps, and medium "
+                        "(default: every checkpoint up to medium)")
     m = sub.add_parser("merge", formatter_class=HelpFormatter,
                        help="add a same-seed rerun's denser checkpoints to the run")
     m.add_argument("--task", required=True)

@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import pomdp_envs
 from futuredd_agent import FutureDD
-from offline_data.checkpoints import SHIPPED_DIR, shipped_manifest
+from offline_data.checkpoints import SHIPPED_DIR, task_selection
 from offline_data.collect import ActorPolicy, collect_kind, source_env_id
 from offline_data.rollout import collect_episodes, episode_seeds, make_vector_env
 
@@ -46,7 +46,8 @@ def _returns(policy, n_episodes, max_steps, seed=100):
 
 
 def _first_checkpoint_episodes(steps):
-    first = min(shipped_manifest()["Hopper"]["medium_replay"], key=lambda r: r["steps"])
+    # version 0's first checkpoint, at 20k env steps (212, above random); version 1's first is from SAC's warm-up
+    first = min(task_selection("Hopper", 0)["medium_replay"], key=lambda r: r["steps"])
     envs = make_vector_env(source_env_id("Hopper"), num_envs=8)
     policy = ActorPolicy(SHIPPED_DIR / first["file"], envs.single_observation_space, envs.single_action_space)
     episodes = collect_episodes(envs, policy, steps, episode_seeds(0), progress=False)

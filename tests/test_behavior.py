@@ -96,3 +96,45 @@ def test_every_checkpoint_is_evaluated_on_the_same_episodes(tmp_path):
     first, second = callback.checkpoint(), callback.checkpoint()
     assert (first.return_mean, first.return_std) == (second.return_mean, second.return_std)
     assert first.n_episodes == 10 and first.return_std > 0  # ten different episodes
+
+
+def test_export_ships_the_actors_the_datasets_act_with_under_the_runs_name(tmp_path, monkeypatch):
+    import json
+    import sys
+    from dataclasses import asdict
+    from pathlib import Path
+
+    import offline_data.checkpoints as checkpoints
+    from offline_data.behavior import CheckpointRecord
+    from offline_data.safe_io import write_json
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    import train_behavior
+
+    shipped = tmp_path / "shipped"
+    monkeypatch.setattr(checkpoints, "SHIPPED_DIR", shipped)
+    monkeypatch.setattr(checkpoints, "MANIFEST", shipped / "manifest.json")
+    monkeypatch.setattr(train_behavior, "SHIPPED_DIR", shipped)
+    run = tmp_path / "runs" / "Hopper"
+    (run / "actors").mkdir(parents=True)
+    (run / "resume").mkdir()
+    for name in ("parameters.safetensors", "state.json"):
+        (run / "resume" / name).write_text(name)
+    records = []
+    for steps, ret in [(5_000, 10.0), (6_000, 12.0), (10_000, 30.0), (11_000, 90.0)]:
+        file = f"actors/step_{steps:09d}.safetensors"
+        (run / file).write_bytes(b"actor %d" % steps)
+        records.append(CheckpointRecord(steps, file, ret, 1.0, 10, 1.0, 0, "train"))
+    write_json(run / "manifest.json", [asdict(r) for r in records])
+
+    train_behavior.main(["export", "--task", "Hopper", "--out", str(tmp_path / "runs"), "--run-name", "dense",
+                         "--replay-every", "5000"])
+    dest = shipped / "Hopper" / "dense"
+    # medium: 30, nearest a third of 90; 6k is not at a multiple of 5k, so no dataset acts with it
+    assert sorted(p.name for p in dest.glob("step_*")) == [
+        "step_000005000.safetensors", "step_000010000.safetensors", "step_000011000.safetensors"]
+    assert (dest / "resume" / "state.json").read_text() == "state.json"
+    assert len(json.loads((dest / "run_manifest.json").read_text())) == 4  # every checkpoint's record
+    entry = checkpoints.shipped_manifest()["Hopper"]
+    assert entry["run"] == "Hopper/dense" and entry["medium"]["file"] == "Hopper/dense/step_000010000.safetensors"
+    assert checkpoints.shipped_run_dir("Hopper") == dest

@@ -146,3 +146,25 @@ def test_the_studies_stay_on_the_datasets_they_ran_on():
     import latent_study
 
     assert latent_study.spec_of("futuredd", "Hopper", "medium", "D2", 0, 10, 10).dataset_version == 0
+
+
+def test_a_named_run_ships_beside_the_earlier_one_and_thins_medium_replay(manifest, tmp_path, monkeypatch):
+    """A retrain that cannot be merged (its actors differ at shared steps) is exported under <task>/<run>/: a new
+    version whose files cannot collide with version 0's, and the run that training resumes from."""
+    monkeypatch.setattr(checkpoints, "SHIPPED_DIR", tmp_path)
+    checkpoints.update_shipped_manifest("Hopper", chosen(140_000, 260_000, [20_000, 140_000]))
+    assert checkpoints.shipped_run_dir("Hopper") == tmp_path / "Hopper"
+    records = [CheckpointRecord(s, f"actors/step_{s:09d}.safetensors", r, 1.0, 10, 1.0, 0, "train")
+               for s, r in [(5_000, 10.0), (10_000, 20.0), (11_000, 25.0), (12_000, 60.0), (15_000, 100.0)]]
+    picked = checkpoints.select_checkpoints(records, replay_every=5_000)
+    assert (picked["medium"].steps, picked["expert"].steps) == (11_000, 15_000)  # 25 is nearest a third of 100
+    assert [r.steps for r in picked["medium_replay"]] == [5_000, 10_000, 11_000]
+    assert [r.steps for r in checkpoints.select_checkpoints(records)["medium_replay"]] == [5_000, 10_000, 11_000]
+    with pytest.raises(ValueError, match="replay_every"):
+        checkpoints.select_checkpoints(records, replay_every=0)
+    checkpoints.update_shipped_manifest("Hopper", picked, run="dense1k")
+    assert checkpoints.dataset_version("Hopper") == 1
+    assert checkpoints.shipped_run_dir("Hopper") == tmp_path / "Hopper" / "dense1k"
+    assert checkpoints.task_selection("Hopper")["medium"]["file"] == "Hopper/dense1k/step_000011000.safetensors"
+    assert checkpoints.task_selection("Hopper", 0)["medium"]["file"] == "Hopper/step_000140000.safetensors"
+    assert segments("Hopper", "medium")[0].checkpoint.as_posix().endswith("/Hopper/dense1k/step_000011000.safetensors")

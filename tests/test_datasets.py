@@ -16,7 +16,7 @@ from minari.data_collector import EpisodeBuffer
 
 import pomdp_envs
 from offline_data import minari_write
-from offline_data.checkpoints import shipped_manifest
+from offline_data.checkpoints import dataset_version, shipped_manifest
 from offline_data.collect import (
     ActorPolicy,
     collect_kind,
@@ -372,11 +372,11 @@ def test_collect_script_builds_several_tasks_and_checks_every_id_first(tmp_path,
             "--no-progress"]
     main(["--tasks", "Hopper", *args])
     printed = capsys.readouterr().out
-    assert "pomdp/hopper/medium-v0" in printed and "MB" in printed
+    assert dataset_id("Hopper", "medium", dataset_version("Hopper")) in printed and "MB" in printed
     with pytest.raises(SystemExit):  # Hopper's ids exist: nothing is collected, Walker2d's included
         main(["--tasks", "Walker2d", "Hopper", *args])
     assert not (tmp_path / "pomdp" / "walker2d").exists()
     main(["--tasks", "Walker2d", "Hopper", *args, "--force"])
     with minari_write.minari_root(tmp_path):
-        for task in ("hopper", "walker2d"):
-            assert minari.load_dataset(f"pomdp/{task}/medium-v0").total_steps >= 40
+        for task in ("Hopper", "Walker2d"):
+            assert minari.load_dataset(dataset_id(task, "medium", dataset_version(task))).total_steps >= 40

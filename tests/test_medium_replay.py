@@ -14,13 +14,16 @@ import torch
 
 from offline_data.behavior import SAC_KWARGS, load_actor
 from offline_data.build import build_datasets
-from offline_data.checkpoints import SHIPPED_DIR, shipped_manifest
+from offline_data.checkpoints import SHIPPED_DIR, shipped_manifest, task_selection
 from offline_data.collect import KINDS, dataset_id, source_env_id
 from offline_data.minari_write import minari_root
 from offline_data.rollout import episode_seeds
 
 TASK = "Hopper"
 ENV_ID = source_env_id(TASK)
+# Version 0's checkpoints, 20k env steps apart, are far enough apart for each part's policy to be told from the
+# others' by its actions (version 1's are 5k apart); the mechanism is the same for every version.
+VERSION = 0
 STEPS = 4200  # Hopper's 8 parts: 300 random steps, 300 for the first checkpoint, 600 for each of the 6 others
 NUM_ENVS = 2  # few sub-envs, so that the whole-episode overshoot of each part stays small
 SEED = 3
@@ -30,11 +33,13 @@ pytestmark = pytest.mark.skipif(TASK not in shipped_manifest(), reason="no shipp
 
 def expected_parts() -> list[dict]:
     """README: the random warm-up, then each checkpoint up to medium for the env steps it was trained for
-    since the previous one (the first since the warm-up), as shares of the medium checkpoint's steps."""
-    manifest = shipped_manifest()[TASK]
+    since the previous one (the first since the warm-up), as shares of the medium checkpoint's steps. A checkpoint
+    saved during the warm-up was trained for no steps since it, so it plays no part."""
+    manifest = task_selection(TASK, VERSION)
     records = sorted(manifest["medium_replay"], key=lambda r: r["steps"])
     assert records[-1]["file"] == manifest["medium"]["file"]  # up to and including medium
     total = records[-1]["steps"]
+    records = [r for r in records if r["steps"] > WARMUP]
     parts = [{"policy": "uniform-random", "share": WARMUP / total}]
     previous = WARMUP
     for record in records:
@@ -49,9 +54,9 @@ def dataset(tmp_path_factory):
     """Per part, in order, the list of its episodes' (stored metadata, stored episode); in a temporary root."""
     root = tmp_path_factory.mktemp("minari")
     (built,) = build_datasets(TASK, ["medium-replay"], STEPS, root=root, num_envs=NUM_ENVS, seed=SEED,
-                              progress=False)
+                              version=VERSION, progress=False)
     with minari_root(root):
-        data = minari.load_dataset(dataset_id(TASK, "medium-replay"))
+        data = minari.load_dataset(dataset_id(TASK, "medium-replay", VERSION))
         metadata = list(data.storage.get_episode_metadata(range(data.total_episodes)))
         episodes = list(data.iterate_episodes())
     assert built.steps == data.total_steps == sum(len(ep.rewards) for ep in episodes)
@@ -112,7 +117,8 @@ def stacked(part):
 def test_parts_are_the_documented_policies_in_order(dataset):
     parts = expected_parts()
     assert SAC_KWARGS["learning_starts"] == WARMUP
-    assert len(dataset) == len(parts) == len(shipped_manifest()[TASK]["medium_replay"]) + 1
+    trained = [r for r in task_selection(TASK, VERSION)["medium_replay"] if r["steps"] > WARMUP]
+    assert len(dataset) == len(parts) == len(trained) + 1
     for index, (expected, part) in enumerate(zip(parts, dataset, strict=True)):
         for meta, _ in part:
             assert meta["policy"] == expected["policy"], f"part {index}"
