@@ -79,8 +79,9 @@ def specs_from(args: argparse.Namespace) -> list[RunSpec]:
 
 def collect_missing(specs: list[RunSpec], root) -> None:
     from offline_data.build import build_datasets, format_built
-    from offline_data.minari_write import check_absent
+    from offline_data.minari_write import check_absent, datasets_root
 
+    root = datasets_root(root)  # --root, else $MINARI_DATASETS_PATH, else Minari's default
     wanted: dict[tuple[str, int], list[str]] = {}
     for spec in specs:
         if not METHODS[spec.method].offline:

@@ -223,3 +223,27 @@ def test_a_result_written_before_a_spec_field_existed_still_counts_as_finished(t
     other.result_path(tmp_path).write_text(json.dumps({"spec": saved}))  # a v0 result under a v1 name
     with pytest.raises(ValueError, match="another configuration"):
         finished(other, tmp_path)
+
+
+def test_collect_missing_collects_only_absent_datasets_under_the_default_root(tmp_path, monkeypatch):
+    """--collect-missing without --root looks where the runs will load from: $MINARI_DATASETS_PATH."""
+    import importlib.util
+    from pathlib import Path
+
+    import offline_data.build as build
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "benchmark.py"
+    spec = importlib.util.spec_from_file_location("benchmark_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    present = RunSpec("bc", "Hopper", "medium", "D2", 0, steps=3)
+    (tmp_path / present.dataset_id).mkdir(parents=True)
+    calls = []
+    monkeypatch.setattr(build, "build_datasets", lambda task, kinds, root, version: calls.append(
+        (task, kinds, root, version)) or [])
+    monkeypatch.setattr(build, "format_built", lambda built: "")
+    specs = [present, RunSpec("bc", "Hopper", "expert", "D2", 0, steps=3),
+             RunSpec("dd", "Hopper", "expert", "F", 0, steps=3), RunSpec("sac_online", "Hopper", ONLINE, "D2", 0, 3)]
+    script.collect_missing(specs, None)
+    assert calls == [("Hopper", ["expert"], tmp_path, 0)]
