@@ -29,15 +29,19 @@ MANIFEST = SHIPPED_DIR / "manifest.json"
 MEDIUM_FRACTION = 1 / 3
 
 
-def select_checkpoints(records: list[CheckpointRecord], replay_every: int | None = None) -> dict:
+def select_checkpoints(records: list[CheckpointRecord], replay_every: int | None = None,
+                       expert: CheckpointRecord | None = None) -> dict:
+    """``expert``: another run's expert, kept, whose third medium is measured against (a rerun that trained only
+    as far as medium; if none of its checkpoints reaches a third, medium is the nearest of all). D4RL's medium and
+    expert policies were not one run either."""
     if replay_every is not None and replay_every < 1:
         raise ValueError(f"replay_every must be a positive number of env steps; got {replay_every}")
     if not records:
         raise ValueError("the run has no checkpoints yet")
     records = sorted(records, key=lambda r: r.steps)
-    expert = max(records, key=lambda r: r.return_mean)
+    expert = max(records, key=lambda r: r.return_mean) if expert is None else expert
     target = MEDIUM_FRACTION * expert.return_mean
-    first = next(i for i, r in enumerate(records) if r.return_mean >= target)
+    first = next((i for i, r in enumerate(records) if r.return_mean >= target), len(records) - 1)
     medium = min(records[: first + 1], key=lambda r: abs(r.return_mean - target))
     replay = [r for r in records if r.steps <= medium.steps
               and (replay_every is None or r.steps % replay_every == 0 or r is medium)]
@@ -103,19 +107,21 @@ def check_versions_unchanged(task: str, sources: dict[str, Path]) -> None:
                          f"act with; export this run as another task's, or restore the run that made them")
 
 
-def update_shipped_manifest(task: str, chosen: dict, run: str | None = None) -> None:
-    """Ship ``chosen``, the selection of a run shipped under ``<task>/`` or, named, under ``<task>/<run>/``.
-    Other checkpoints than the current selection's are a new dataset version; the current selection is kept
-    under ``earlier``."""
+def update_shipped_manifest(task: str, chosen: dict, run: str | None = None, keep_expert: bool = False) -> None:
+    """Ship ``chosen``, the selection of a run shipped under ``<task>/`` or, named, under ``<task>/<run>/``
+    (with ``keep_expert``, its medium and medium-replay beside the current expert). Other checkpoints than the
+    current selection's are a new dataset version; the current selection is kept under ``earlier``."""
     manifest = shipped_manifest()
     folder = task if run is None else f"{task}/{run}"
+    if keep_expert and task not in manifest:
+        raise ValueError(f"{task} has no shipped expert to keep")
 
     def shipped(record: CheckpointRecord) -> dict:
         return {**asdict(record), "file": f"{folder}/{Path(record.file).name}"}
 
     selection = {
         "medium": shipped(chosen["medium"]),
-        "expert": shipped(chosen["expert"]),
+        "expert": manifest[task]["expert"] if keep_expert else shipped(chosen["expert"]),
         "medium_replay": [shipped(r) for r in chosen["medium_replay"]],
     }
     entry = {**selection, "dataset_version": 0, **({"run": folder} if run else {})}

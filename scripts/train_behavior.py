@@ -8,6 +8,8 @@ checkpoints that datasets are collected from.
     python scripts/train_behavior.py merge --task Hopper --rerun runs/behavior_fine   # denser early checkpoints
     python scripts/train_behavior.py export --task Hopper --out runs/behavior_dense --run-name dense1k \
         --replay-every 5000   # a retrain that cannot be merged: shipped beside the earlier run
+    python scripts/train_behavior.py export --task Walker2d --out runs/behavior_dense --run-name dense2k \
+        --keep-expert         # a rerun as far as medium: its medium and medium-replay, the shipped expert
 
 ``train`` writes actors, manifest.json and a resumable state under
 runs/behavior/<task>/; ``export`` copies the actors that the datasets act with
@@ -31,6 +33,7 @@ from stable_baselines3.common.logger import configure
 from offline_data.behavior import (
     SAC_KWARGS,
     CheckpointCallback,
+    CheckpointRecord,
     load_training_state,
     make_sac,
     merge_rerun,
@@ -43,6 +46,7 @@ from offline_data.checkpoints import (
     markdown_table,
     select_checkpoints,
     shipped_run_dir,
+    task_selection,
     update_shipped_manifest,
 )
 from offline_data.safe_io import recover
@@ -85,10 +89,12 @@ def export(args) -> None:
     regenerate every dataset and resume training."""
     run_dir = Path(args.out) / args.task
     records = read_manifest(run_dir / "manifest.json")
-    chosen = select_checkpoints(records, args.replay_every)
+    kept = CheckpointRecord(**task_selection(args.task)["expert"]) if args.keep_expert else None
+    chosen = select_checkpoints(records, args.replay_every, expert=kept)
     folder = Path(args.task) if args.run_name is None else Path(args.task) / args.run_name
     dest = SHIPPED_DIR / folder
-    used = {r.steps: r for r in [chosen["medium"], chosen["expert"], *chosen["medium_replay"]]}.values()
+    acting = [chosen["medium"], *chosen["medium_replay"], *([] if kept else [chosen["expert"]])]
+    used = {r.steps: r for r in acting}.values()
     check_versions_unchanged(args.task, {(folder / Path(r.file).name).relative_to(args.task).as_posix():
                                          run_dir / r.file for r in used})
     (dest / "resume").mkdir(parents=True, exist_ok=True)
@@ -97,7 +103,7 @@ def export(args) -> None:
     shutil.copyfile(run_dir / "manifest.json", dest / "run_manifest.json")
     for name in ("parameters.safetensors", "state.json"):
         shutil.copyfile(run_dir / "resume" / name, dest / "resume" / name)
-    update_shipped_manifest(args.task, chosen, args.run_name)
+    update_shipped_manifest(args.task, chosen, args.run_name, keep_expert=args.keep_expert)
     print(f"exported {args.task} to {dest}: medium at {chosen['medium'].steps} steps "
           f"({chosen['medium'].return_mean:.0f}), expert at {chosen['expert'].steps} "
           f"({chosen['expert'].return_mean:.0f}), {len(chosen['medium_replay'])} medium-replay checkpoints")
@@ -137,6 +143,9 @@ def main(argv=None) -> None:
     e.add_argument("--replay-every", type=int, default=None,
                    help="medium-replay acts with the checkpoints at multiples of this many env steps, and medium "
                         "(default: every checkpoint up to medium)")
+    e.add_argument("--keep-expert", action="store_true",
+                   help="keep the shipped expert and choose medium against a third of its return: for a rerun "
+                        "that trained only as far as medium")
     m = sub.add_parser("merge", formatter_class=HelpFormatter,
                        help="add a same-seed rerun's denser checkpoints to the run")
     m.add_argument("--task", required=True)

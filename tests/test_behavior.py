@@ -127,8 +127,8 @@ def test_export_ships_the_actors_the_datasets_act_with_under_the_runs_name(tmp_p
         records.append(CheckpointRecord(steps, file, ret, 1.0, 10, 1.0, 0, "train"))
     write_json(run / "manifest.json", [asdict(r) for r in records])
 
-    train_behavior.main(["export", "--task", "Hopper", "--out", str(tmp_path / "runs"), "--run-name", "dense",
-                         "--replay-every", "5000"])
+    export = ["export", "--task", "Hopper", "--out", str(tmp_path / "runs")]
+    train_behavior.main([*export, "--run-name", "dense", "--replay-every", "5000"])
     dest = shipped / "Hopper" / "dense"
     # medium: 30, nearest a third of 90; 6k is not at a multiple of 5k, so no dataset acts with it
     assert sorted(p.name for p in dest.glob("step_*")) == [
@@ -138,3 +138,19 @@ def test_export_ships_the_actors_the_datasets_act_with_under_the_runs_name(tmp_p
     entry = checkpoints.shipped_manifest()["Hopper"]
     assert entry["run"] == "Hopper/dense" and entry["medium"]["file"] == "Hopper/dense/step_000010000.safetensors"
     assert checkpoints.shipped_run_dir("Hopper") == dest
+
+    # a rerun as far as medium, beside the shipped expert (11k, 90): medium is measured against a third of it
+    rerun = [CheckpointRecord(s, f"actors/step_{s:09d}.safetensors", r, 1.0, 10, 1.0, 0, "rerun")
+             for s, r in [(2_000, 5.0), (4_000, 28.0), (6_000, 33.0)]]
+    for record in rerun:
+        (run / record.file).write_bytes(b"rerun %d" % record.steps)
+    write_json(run / "manifest.json", [asdict(r) for r in rerun])
+    train_behavior.main([*export, "--run-name", "rerun", "--keep-expert"])
+    entry = checkpoints.shipped_manifest()["Hopper"]
+    assert entry["dataset_version"] == 1 and entry["run"] == "Hopper/rerun"
+    assert entry["expert"]["file"] == "Hopper/dense/step_000011000.safetensors" and entry["expert"]["steps"] == 11_000
+    # 28 is nearest 30 among those up to 33, the first past it
+    assert entry["medium"]["file"] == "Hopper/rerun/step_000004000.safetensors"
+    assert [r["steps"] for r in entry["medium_replay"]] == [2_000, 4_000]
+    assert sorted(p.name for p in (shipped / "Hopper" / "rerun").glob("step_*")) == [
+        "step_000002000.safetensors", "step_000004000.safetensors"]
