@@ -23,7 +23,8 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
     results, agents, out = tmp_path / "results", tmp_path / "agents", tmp_path / "pretrained"
     assert benchmark.main(["--methods", "dd", "--tasks", "Hopper", "--kinds", "medium", "--seeds", "0", "1",
                            "--steps", "3", "--episodes", "2", "--out", str(results), "--root", str(root),
-                           "--save-agents", str(agents), "--workers", "1", "--no-progress"]) == 0
+                           "--save-agents", str(agents), "--workers", "1", "--no-progress",
+                           "--dataset-version", "0"]) == 0  # the version tiny_hopper wrote
     records = {r["spec"]["seed"]: r for r in benchmark.load_results(results)}
     assert all((agents / r["run_id"] / "agent.json").exists() for r in records.values())
 

@@ -7,6 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from benchmarking.runs import RunSpec
+from offline_data.checkpoints import dataset_version
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -32,7 +35,8 @@ def smoke_run(tmp_path_factory):
 def test_quickstart_smoke_runs_end_to_end(smoke_run):
     cwd, out = smoke_run
     qs = cwd / "runs" / "quickstart"
-    assert "| dataset | FutureDD | DD |" in out and "| hopper-medium-expert (D2) |" in out
+    row = RunSpec("dd", "Hopper", "medium-expert", "D2", 0, 1, dataset_version=dataset_version("Hopper")).row
+    assert "| dataset | FutureDD | DD |" in out and f"| {row} |" in out
     assert "(n=1)" in out and "± 0.0" not in out  # one seed: no std to show
     assert "short demo run" in out and "phases: collect" in out
     assert "agents: runs/quickstart/agents/futuredd, runs/quickstart/agents/dd" in out
