@@ -93,6 +93,12 @@ def grid_scores(out: Path, runs: dict[str, dict]) -> dict[tuple[str, str], dict[
     return table
 
 
+def every_tuned_point(results: Path, out: Path, seeds) -> dict:
+    """``grid_scores`` of every run in ``results`` with one of ``seeds``, whatever this call's kinds and
+    configurations: table.md keeps the rows that earlier calls tuned."""
+    return grid_scores(out, {r["run_id"]: r for r in load_results(results) if r["spec"]["seed"] in seeds})
+
+
 def best_points(table) -> dict[tuple[str, str], tuple[float, float]]:
     """The setting with the highest mean validation score, for every (dataset, configuration) whose grid points
     all have the same number of agents."""
@@ -165,7 +171,7 @@ def main(argv=None) -> None:
                 for r, w, t in itertools.product(tuning, args.weights, args.targets)]
         for job in jobs:
             job.result()
-        table = grid_scores(out, {r["run_id"]: r for r in tuning})
+        table = every_tuned_point(results, out, args.seeds)
         best = best_points(table)
         (out / "table.md").write_text(table_text(table, best))
         print(table_text(table, best))

@@ -77,3 +77,19 @@ def test_apply_reuses_the_scores_at_the_agents_own_setting_and_evaluates_elsewhe
     assert played == [(default[0], 0.5)]
     applied = json.loads(specs[0].result_path(tmp_path / "tuned").read_text())
     assert not applied["tuning"]["reused_benchmark_scores"] and applied["tuning"]["target_fraction"] == 0.5
+
+
+def test_the_table_keeps_every_kind_tuned_before_not_only_this_calls(tmp_path):
+    results, out = tmp_path / "results", tmp_path / "tuning"
+    for kind, seed, score in [("medium", 0, 10.0), ("medium-expert", 0, 20.0), ("medium", 5, 99.0)]:
+        spec = RunSpec("dd", "Hopper", kind, "D2", seed, steps=3)
+        path = spec.result_path(results)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"run_id": spec.run_id, "spec": spec.__dict__, "scores": {}}))
+        point = out / spec.run_id / "w1.2_t0.8.json"
+        point.parent.mkdir(parents=True)
+        point.write_text(json.dumps({"run_id": spec.run_id, "guidance_weight": 1.2, "target_fraction": 0.8,
+                                     "scores": {"mean_normalized": score}}))
+    table = tune_guidance.every_tuned_point(results, out, seeds=[0, 1])
+    assert table == {("hopper-medium (D2)", "dd"): {(1.2, 0.8): [10.0]},
+                     ("hopper-medium-expert (D2)", "dd"): {(1.2, 0.8): [20.0]}}  # seed 5 was not tuned on
