@@ -91,12 +91,11 @@ def export(args) -> None:
     records = read_manifest(run_dir / "manifest.json")
     kept = CheckpointRecord(**task_selection(args.task)["expert"]) if args.keep_expert else None
     chosen = select_checkpoints(records, args.replay_every, expert=kept)
-    folder = Path(args.task) if args.run_name is None else Path(args.task) / args.run_name
-    dest = SHIPPED_DIR / folder
+    prefix = "" if args.run_name is None else f"{args.run_name}/"  # the shipped files' path under <task>/
+    dest = SHIPPED_DIR / args.task / prefix
     acting = [chosen["medium"], *chosen["medium_replay"], *([] if kept else [chosen["expert"]])]
     used = {r.steps: r for r in acting}.values()
-    check_versions_unchanged(args.task, {(folder / Path(r.file).name).relative_to(args.task).as_posix():
-                                         run_dir / r.file for r in used})
+    check_versions_unchanged(args.task, {prefix + Path(r.file).name: run_dir / r.file for r in used})
     (dest / "resume").mkdir(parents=True, exist_ok=True)
     for record in used:
         shutil.copyfile(run_dir / record.file, dest / Path(record.file).name)
