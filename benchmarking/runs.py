@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarking.methods import DIFFUSION_METHODS, check_method
-from futuredd_agent.config import make_config, parse_overrides
+from futuredd_agent.config import FutureDDConfig, make_config, parse_overrides
 
 #: ``report(run_id, phase, done, total)``: how a run tells the sweep where it is.
 Reporter = Callable[[str, str, int, int], None]
@@ -123,7 +123,23 @@ def finished(spec: RunSpec, results_dir: str | Path) -> bool:
     if saved != asdict(spec):
         raise ValueError(f"{path} holds a result of another configuration ({saved}); expected {asdict(spec)}. "
                          f"Use another results directory, or delete the file to rerun it")
+    changed = preset_drift(spec, read_json(path).get("config"))
+    if changed:
+        raise ValueError(f"{path} was trained under another {spec.preset!r} preset: " + "; ".join(
+            f"{name} was {old!r}, is {new!r}" for name, old, new in changed)
+            + ". Use another results directory, or delete the file to rerun it")
     return True
+
+
+def preset_drift(spec: RunSpec, saved_config: dict[str, Any] | None) -> list[tuple[str, Any, Any]]:
+    """(field, the result's value, the spec's value now) where a diffusion run's recorded config departs from
+    what its preset and overrides give today: a preset that changed since the run is not the same spec."""
+    if spec.method not in DIFFUSION_METHODS or not isinstance(saved_config, dict):
+        return []
+    defaults = FutureDDConfig().to_dict()  # a result written before a field existed had its default
+    now = make_config(spec.preset, spec.method, **spec.overrides()).to_dict()
+    return [(name, saved_config.get(name, defaults[name]), value) for name, value in now.items()
+            if saved_config.get(name, defaults[name]) != value]
 
 
 def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | None = None,

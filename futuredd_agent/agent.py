@@ -223,8 +223,8 @@ class FutureDD:
                 sampling_steps: int | None = None, sampler: str | None = None) -> tuple[np.ndarray, AgentState]:
         """SB3's recurrent-policy contract: ``state`` carries each env's history
         (and its last plan, and its noise stream), ``episode_start`` clears it.
-        ``deterministic`` takes the prior's mean for z; the diffusion sample itself
-        is always drawn, from the episode's own seeded stream.
+        ``deterministic`` takes the prior's mean for z (unless ``plan_latent="sample"``);
+        the diffusion sample itself is always drawn, from the episode's own seeded stream.
         """
         if self.obs_normalizer is None:
             raise RuntimeError("the agent has not been trained or loaded: call learn() or FutureDD.load() first")
@@ -250,12 +250,15 @@ class FutureDD:
         device = self.device
         with torch.no_grad():
             o = torch.as_tensor(self.obs_normalizer.normalize(obs), device=device)
-            z = self.ema.latent(o, target, _drawer(generators, device), sample=not deterministic)
+            z = self.ema.latent(o, target, _drawer(generators, device),
+                                sample=not deterministic or cfg.plan_latent == "sample")
             s = torch.cat([o, z], dim=-1).cpu().numpy()
         full = lengths >= cfg.history
         history[full] = np.roll(history[full], -1, axis=1)  # drop the oldest row
         lengths = np.minimum(lengths + 1, cfg.history)
         history[np.arange(n), lengths - 1] = s
+        if cfg.start_padding == "first":  # the past before the episode repeats its first row, as in training
+            history[starts], lengths[starts] = s[starts][:, None], cfg.history
         # A warm start needs the episode's previous plan: an episode's first step plans in full.
         if sampler == "warm":
             groups = [(calls > 0, "warm", steps), (calls == 0, cfg.warm_first, cfg.sampling_steps_of(cfg.warm_first))]

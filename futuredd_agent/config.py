@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 SAMPLERS = ("ddpm", "ddim", "warm")
+START_PADDINGS = ("none", "first")
 
 
 @dataclass(frozen=True)
@@ -19,6 +20,12 @@ class FutureDDConfig:
     # Window: H rows, the first ``history`` of them in-painted (the current step is row history-1).
     horizon: int = 16
     history: int = 4
+    # Beyond the paper (off in its preset). An episode's first history-1 steps have a shorter past. "none": they plan
+    # with the short history in-painted at rows 0..t and the rows after it denoised, rows that training (whose windows
+    # all start inside an episode) never denoises. "first": the past before the episode is its first row, repeated,
+    # in training windows (which may then start before the episode) and in planning: the current step is always row
+    # history-1.
+    start_padding: str = "none"
     # Future encoder q(z_t | o, a over t+future_offset .. t+future_offset+future_length-1).
     latent_dim: int = 8  # 0 = Decision Diffuser: no encoder, no prior
     future_offset: int = 1
@@ -43,6 +50,11 @@ class FutureDDConfig:
     prior_history_prob: float = 0.0
     free_bits: float = 0.0  # nats per latent dim: KL(q || N(0, I)) below it is not penalized (against collapse)
     prior_layers: int = 1  # hidden layers of the prior's MLP (the paper's: 1)
+    # How planning gets z_t from the prior. "mean": its mean when predict is deterministic (DESIGN.md), a sample
+    # otherwise. "sample": always a sample, from the episode's seeded noise stream, as the paper's text has it ("the
+    # prior future sampled from the prior model") and as training in-paints samples of q: with a broad q, the mean
+    # (a zero vector when q is N(0, I)) is a history z the denoiser never saw.
+    plan_latent: str = "mean"
     # Sample and select (PDT, Dichotomy of Control): N prior samples of z_t, the best by a return head g(o, z).
     select_samples: int = 0
     value_hidden: int = 128
@@ -94,6 +106,10 @@ class FutureDDConfig:
 
     def __post_init__(self):
         problems = []
+        if self.plan_latent not in ("mean", "sample"):
+            problems.append(f"plan_latent must be 'mean' or 'sample', not {self.plan_latent!r}")
+        if self.start_padding not in START_PADDINGS:
+            problems.append(f"start_padding must be one of {START_PADDINGS}, not {self.start_padding!r}")
         if self.horizon < 2 or not 1 <= self.history < self.horizon:
             problems.append(f"need 1 <= history < horizon (history={self.history}, horizon={self.horizon})")
         if self.horizon % 2 ** (len(self.unet_mults) - 1):
@@ -173,7 +189,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         batch_size=32, learning_rate=2e-4, ema_decay=0.995, ema_every=10, ema_start=2000,
         ddim_steps=20, checkpoint_every=10_000, target_return=0.9,
     ),
-    "cpu": dict(),
+    "cpu": dict(start_padding="first", plan_latent="sample"),
 }
 
 #: The paper's three methods, as overrides of a preset.

@@ -3,7 +3,10 @@
 A window is H consecutive rows of one episode starting at t0; its first
 ``history`` rows are in-painted and row history-1 is the current step. Rows
 past the episode's last observation, and future tokens past it, are padding:
-zeros, masked out of every loss, never another episode's data.
+zeros, masked out of every loss, never another episode's data. With
+``start_padding="first"`` a window may start up to history-1 steps before the
+episode, and its rows before the episode repeat the episode's first row
+(``row_padding``), as planning repeats it at an episode's first steps.
 """
 
 from __future__ import annotations
@@ -115,7 +118,8 @@ class WindowSampler:
         self.rtg = np.concatenate([returns_to_go(r, d, config) for r, d in
                                    zip(episodes.rewards, episodes.terminated, strict=True)])
         # The current row (t0 + history - 1) must have an action and a next observation.
-        starts = [(i, t0) for i, n in enumerate(lengths) for t0 in range(0, n - config.history + 1)]
+        first = -(config.history - 1) if config.start_padding == "first" else 0
+        starts = [(i, t0) for i, n in enumerate(lengths) for t0 in range(first, n - config.history + 1)]
         if not starts:
             raise ValueError(f"no episode is longer than history={config.history} steps")
         self.starts = np.array(starts)
@@ -134,23 +138,25 @@ class WindowSampler:
         n = self.n_actions[episode][:, None]  # last row index of each episode
         offset = self.offsets[episode][:, None]
         rows = t0[:, None] + np.arange(cfg.horizon)  # (B, H) time index in the episode
-        row_valid = rows <= n
-        action_valid = rows < n
-        index = offset + np.minimum(rows, n)
+        row_valid = rows <= n  # rows before the episode (start_padding) hold its first row: valid, and padding
+        action_valid = (rows < n) & (rows >= 0)
+        index = offset + np.clip(rows, 0, n)
         batch = {
             "obs": self.obs[index] * row_valid[..., None],
             "actions": self.actions[index] * action_valid[..., None],
             "row_valid": row_valid,
+            "row_padding": rows < 0,
             "action_valid": action_valid,
             "row_returns": self.rtg[index] * row_valid,
             "returns": self.rtg[index[:, cfg.history - 1]][:, None],
         }
         if cfg.uses_latent:
             # One stream of future steps for the whole window: t0+u .. t0+H-1+u+L-1 (row t's future is a band of it).
+            # Bands of padding rows reach before the episode; their z is the first row's (FutureDDModel.loss).
             steps = t0[:, None] + cfg.future_offset + np.arange(cfg.horizon + cfg.future_length - 1)
-            stream_index = offset + np.minimum(steps, n)
-            batch["stream_obs_valid"] = steps <= n
-            batch["stream_action_valid"] = steps < n
+            stream_index = offset + np.clip(steps, 0, n)
+            batch["stream_obs_valid"] = (steps <= n) & (steps >= 0)
+            batch["stream_action_valid"] = (steps < n) & (steps >= 0)
             batch["stream_obs"] = self.obs[stream_index] * batch["stream_obs_valid"][..., None]
             batch["stream_actions"] = self.actions[stream_index] * batch["stream_action_valid"][..., None]
         return {k: torch.as_tensor(np.ascontiguousarray(v)) for k, v in batch.items()}

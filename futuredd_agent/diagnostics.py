@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from futuredd_agent.data import WindowSampler
-from futuredd_agent.model import masked_mean
+from futuredd_agent.model import first_row_on_padding, masked_mean
 from futuredd_agent.nets.future import gaussian_kl
 
 
@@ -41,9 +41,10 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
     batch = WindowSampler(episodes, cfg, agent.obs_normalizer, agent.action_normalizer).sample(
         n_windows, np.random.default_rng(seed))
     b = batch["obs"].shape[0]
-    mu_q, log_std_q = model.encode(batch)
+    mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
     mu_p, log_std_p = model.prior(batch["obs"], batch["row_returns"][..., None])
     valid = batch["row_valid"]
+    real = valid & ~batch["row_padding"]  # statistics over real rows, not over the copies of a first row
     pair_valid = batch["action_valid"][:, :-1] & valid[:, 1:]
 
     def inverse_mse(z: torch.Tensor) -> float:
@@ -53,13 +54,13 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
 
     shuffled = mu_q[torch.randperm(b, generator=torch.Generator().manual_seed(seed))]
     return {
-        "kl_standard": float(masked_mean(gaussian_kl(mu_q, log_std_q).sum(-1), valid)),
-        "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p).sum(-1), valid)),
-        "encoder_mu_std": mu_q[valid].std(0).tolist(),
-        "encoder_sigma": log_std_q[valid].exp().mean(0).tolist(),
-        "prior_mu_std": mu_p[valid].std(0).tolist(),
-        "prior_sigma": log_std_p[valid].exp().mean(0).tolist(),
-        "prior_to_encoder_rms": float(((mu_q - mu_p)[valid] ** 2).mean().sqrt()),
+        "kl_standard": float(masked_mean(gaussian_kl(mu_q, log_std_q).sum(-1), real)),
+        "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p).sum(-1), real)),
+        "encoder_mu_std": mu_q[real].std(0).tolist(),
+        "encoder_sigma": log_std_q[real].exp().mean(0).tolist(),
+        "prior_mu_std": mu_p[real].std(0).tolist(),
+        "prior_sigma": log_std_p[real].exp().mean(0).tolist(),
+        "prior_to_encoder_rms": float(((mu_q - mu_p)[real] ** 2).mean().sqrt()),
         "inverse_mse": {"encoder_mean": inverse_mse(mu_q), "prior_mean": inverse_mse(mu_p),
                         "zeros": inverse_mse(torch.zeros_like(mu_q)), "shuffled": inverse_mse(shuffled)},
         "n_windows": n_windows,
@@ -73,8 +74,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     ``obs_eps_mse``: the denoiser's eps error on the observation channels of the planned rows, at noise steps
     K/4, K/2 and K-1 (with returns); the actions are read from these channels, so a latent that raises it hurts.
     ``plan_next_obs_mse`` and ``plan_action_mse``: one plan per window from its history rows (z in-painted as
-    planning does: the prior's mean at the agent's target return), against the data's next observation and
-    action (both normalized). A broken planner shows errors far above the inverse dynamics' own error on the
+    deterministic planning does: the prior's mean, or a sample with plan_latent="sample"), against the data's
+    next observation and action (both normalized). A broken planner shows errors far above the inverse dynamics' own error on the
     real next observation (``inverse_on_data_mse``). ``plan_with_encoder_z`` (with in-painted z): the same plans
     with the encoder's mean on the history rows, which has seen the future: what a prior that matched the encoder
     would give, so its distance to the first pair is the prior gap's cost.
@@ -90,7 +91,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     history_rows = (torch.arange(h) < c).expand(b, h)
     states = obs
     if cfg.uses_latent:
-        mu_q, log_std_q = model.encode(batch)
+        mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
         states = torch.cat([obs, mu_q + log_std_q.exp() * torch.randn(mu_q.shape, generator=g)], dim=-1)
     planned_rows = (~history_rows & valid)[..., None].expand(-1, -1, obs_dim)
     obs_eps = {}
@@ -117,7 +118,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
 
     planned_z = None
     if cfg.uses_latent:
-        planned_z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw).reshape(b, c, -1)
+        planned_z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw,
+                                 sample=cfg.plan_latent == "sample").reshape(b, c, -1)
     next_obs_mse, action_mse = plan_errors(planned_z)
     real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)
     on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool))[:, 0]

@@ -18,6 +18,15 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (values * mask).sum() / mask.sum().clamp_min(1.0)
 
 
+def first_row_on_padding(values: torch.Tensor, padding: torch.Tensor) -> torch.Tensor:
+    """(B, H, d) per-row values with the rows before the episode (``padding``, start_padding="first") set to
+    the episode's first row's, as planning repeats that row's s = (o, z)."""
+    if not padding.any():
+        return values
+    first = values[torch.arange(values.shape[0], device=values.device), padding.sum(1)]
+    return torch.where(padding[..., None], first[:, None], values)
+
+
 class FutureDDModel(nn.Module):
     """With ``latent_dim == 0`` this is Decision Diffuser: s = o, no encoder, no prior."""
 
@@ -97,13 +106,16 @@ class FutureDDModel(nn.Module):
         if cfg.uses_latent:
             mu_q, log_std_q = self.encode(batch)
             z = mu_q + log_std_q.exp() * torch.randn_like(mu_q)
+            padding = batch["row_padding"]
+            real = row_valid & ~padding
+            z = first_row_on_padding(z, padding)
             mu_p, log_std_p = self.prior(obs, batch["row_returns"][..., None])
-            valid = row_valid[..., None].to(obs.dtype)
+            valid = real[..., None].to(obs.dtype)
             kl_per_dim = (gaussian_kl(mu_q, log_std_q) * valid).sum((0, 1)) / valid.sum().clamp_min(1.0)
             logs["kl_standard"] = kl_per_dim.sum()
             kl_penalized = kl_per_dim.clamp_min(cfg.free_bits).sum() if cfg.free_bits else logs["kl_standard"]
             kl_prior = gaussian_kl(mu_q.detach(), log_std_q.detach(), mu_p, log_std_p).sum(-1)
-            logs["kl_prior"] = masked_mean(kl_prior, row_valid)
+            logs["kl_prior"] = masked_mean(kl_prior, real)
             future_loss = cfg.beta * kl_penalized + logs["kl_prior"]
             z = z.detach() if cfg.detach_latent else z
             if cfg.inpaints_latent and cfg.prior_history_prob:
@@ -112,7 +124,7 @@ class FutureDDModel(nn.Module):
                 z = torch.where(swap, mu_p.detach(), z)
             if cfg.select_samples:
                 predicted_return = self.return_head(obs, z.detach())
-                logs["return_head"] = masked_mean((predicted_return - batch["row_returns"]) ** 2, row_valid)
+                logs["return_head"] = masked_mean((predicted_return - batch["row_returns"]) ** 2, real)
                 extra_loss = logs["return_head"]
             states = torch.cat([obs, z], dim=-1)
         else:

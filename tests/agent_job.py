@@ -28,11 +28,11 @@ TINY = dict(horizon=8, history=2, future_length=4, unet_dim=8, unet_mults=(1, 2)
             checkpoint_every=5, ema_start=4, ema_every=2)
 
 
-def tiny_agent(seed: int = 0, variant: str = "futuredd") -> FutureDD:
+def tiny_agent(seed: int = 0, variant: str = "futuredd", **overrides) -> FutureDD:
     env = gym.make("pomdp_envs/Hopper-D2-v0")
     mask = env.get_wrapper_attr("observation_mask")
     return FutureDD(env.observation_space, env.action_space, config="cpu", variant=variant, seed=seed,
-                    mask=mask, **TINY)
+                    mask=mask, **{**TINY, **overrides})
 
 
 def tiny_episodes():

@@ -72,7 +72,8 @@ def test_evaluate_policy_runs_on_a_dummy_vec_env(trained):
     assert len(rewards) == 4 and all(1 <= n <= 15 for n in lengths)
 
 
-def test_predict_carries_history_and_resets_it_on_episode_start(trained):
+def test_predict_carries_history_and_resets_it_on_episode_start(episodes):
+    trained = tiny_agent(start_padding="none").learn(episodes, total_steps=3, progress_bar=False)
     obs = np.stack([gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=s)[0] for s in range(3)])
     _, state = trained.predict(obs)
     assert state[1].tolist() == [1, 1, 1]
@@ -81,6 +82,30 @@ def test_predict_carries_history_and_resets_it_on_episode_start(trained):
     assert state[1].tolist() == [TINY["history"]] * 3  # the queue is capped at c
     _, state = trained.predict(obs, state=state, episode_start=np.array([True, False, False]))
     assert state[1].tolist() == [1, TINY["history"], TINY["history"]]
+
+
+def test_start_padding_fills_the_history_with_the_first_row_at_an_episode_start(episodes):
+    agent = tiny_agent(start_padding="first").learn(episodes, total_steps=3, progress_bar=False)
+    env = gym.make("pomdp_envs/Hopper-D2-v0")
+    obs = np.stack([env.reset(seed=s)[0] for s in range(2)])
+    _, state = agent.predict(obs)
+    c = TINY["history"]
+    assert state.lengths.tolist() == [c, c]  # the current step is row c-1 from the first step on
+    assert np.array_equal(state.history, np.repeat(state.history[:, :1], c, axis=1))
+    _, state = agent.predict(obs + 0.1, state=state, episode_start=np.array([False, True]))
+    assert not np.array_equal(state.history[0, -1], state.history[0, 0])  # env 0 pushed a new row
+    assert np.array_equal(state.history[1], np.repeat(state.history[1, :1], c, axis=0))  # env 1 restarted
+
+
+@pytest.mark.parametrize("plan_latent", ["mean", "sample"])
+def test_plan_latent_decides_whether_a_deterministic_plan_in_paints_the_priors_mean(episodes, plan_latent):
+    agent = tiny_agent(plan_latent=plan_latent).learn(episodes, total_steps=3, progress_bar=False)
+    obs = gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=0)[0]
+    first, again = (agent.predict(obs)[1].history[0, 0, obs.shape[0]:] for _ in range(2))
+    np.testing.assert_array_equal(first, again)  # the episode's seeded stream: reproducible either way
+    o = torch.as_tensor(agent.obs_normalizer.normalize(obs[None]))
+    mean = agent.ema.latent(o, agent.target_return, lambda shape: torch.zeros(shape))[0].detach().numpy()
+    assert np.allclose(first, mean) == (plan_latent == "mean")
 
 
 def test_per_call_overrides_reach_the_planner(trained, monkeypatch):

@@ -316,19 +316,23 @@ def test_warm_start_plans_the_first_step_in_full_then_k_steps_from_the_previous_
     calls.clear()
     _, state3 = agent.predict(obs, state=state2, episode_start=[True, False], sampler="warm", sampling_steps=2)
     assert sorted(calls) == [2] * agent.config.ddim_steps + [2, 2]  # env 0 restarts in full, env 1 stays warm
-    assert list(state3.calls) == [1, 3] and list(state3.lengths) == [1, 2]
+    c = agent.config.history
+    assert list(state3.calls) == [1, 3] and list(state3.lengths) == ([c, c] if agent.config.start_padding == "first"
+                                                                     else [1, 2])
 
 
 def test_warm_start_follows_the_previous_plan(trained):
-    """The warm sample starts from the previous plan: a different previous plan gives a different action."""
+    """The warm sample starts from the previous plan: a different previous plan gives a different plan."""
     agent = trained
     obs = np.zeros((1, agent.observation_space.shape[0]))
     _, state = agent.predict(obs, sampler="warm", sampling_steps=1)
-    a, _ = agent.predict(obs, state=state, sampler="warm", sampling_steps=1)
-    b, _ = agent.predict(obs, state=state._replace(plans=state.plans + 0.8), sampler="warm", sampling_steps=1)
-    again, _ = agent.predict(obs, state=state, sampler="warm", sampling_steps=1)
+    a, after_a = agent.predict(obs, state=state, sampler="warm", sampling_steps=1)
+    _, after_b = agent.predict(obs, state=state._replace(plans=state.plans + 0.8), sampler="warm", sampling_steps=1)
+    again, after_again = agent.predict(obs, state=state, sampler="warm", sampling_steps=1)
     np.testing.assert_array_equal(a, again)
-    assert not np.allclose(a, b)
+    np.testing.assert_array_equal(after_a.plans, after_again.plans)
+    c = agent.config.history  # the planned rows; the history rows are in-painted either way
+    assert not np.allclose(after_a.plans[:, c:], after_b.plans[:, c:])
 
 
 @pytest.mark.parametrize("steps", [0, TINY["diffusion_steps"] + 1])

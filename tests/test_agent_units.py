@@ -10,7 +10,7 @@ from torch.distributions import Normal, kl_divergence
 from futuredd_agent import PRESETS, VARIANTS, make_config
 from futuredd_agent.data import Episodes, Normalizer, WindowSampler
 from futuredd_agent.diffusion import GaussianDiffusion, cosine_beta_schedule, guided_epsilon
-from futuredd_agent.model import FutureDDModel
+from futuredd_agent.model import FutureDDModel, first_row_on_padding
 from futuredd_agent.nets.future import gaussian_kl
 
 
@@ -123,7 +123,7 @@ def _identity_normalizer(dim):
 
 
 def test_windows_never_cross_episodes_and_pad_with_masked_zeros():
-    config = make_config("cpu", horizon=8, history=2, future_length=4, future_offset=1)
+    config = make_config("cpu", horizon=8, history=2, future_length=4, future_offset=1, start_padding="none")
     lengths = [3, 10, 5]
     sampler = WindowSampler(_labelled_episodes(lengths), config, _identity_normalizer(3), _identity_normalizer(2))
     batch = {k: v.numpy() for k, v in sampler.sample(512, np.random.default_rng(0)).items()}
@@ -150,7 +150,7 @@ def test_windows_never_cross_episodes_and_pad_with_masked_zeros():
 
 
 def test_padded_rows_and_future_tokens_do_not_change_any_loss():
-    config = make_config("cpu", horizon=8, history=2, future_length=4, encoder_dropout=0.0)
+    config = make_config("cpu", horizon=8, history=2, future_length=4, encoder_dropout=0.0, start_padding="none")
     sampler = WindowSampler(_labelled_episodes([3, 4]), config, _identity_normalizer(3), _identity_normalizer(2))
     batch = sampler.sample(16, np.random.default_rng(1))
     assert not batch["row_valid"].all() and not batch["stream_obs_valid"].all()
@@ -167,6 +167,42 @@ def test_padded_rows_and_future_tokens_do_not_change_any_loss():
     moved = dict(batch)
     moved["obs"] = batch["obs"] + 0.5 * batch["row_valid"][..., None]
     assert _losses(model, moved)["diffusion"] != pytest.approx(clean["diffusion"], rel=1e-6)
+
+
+def test_start_padding_windows_begin_before_the_episode_and_repeat_its_first_row():
+    config = make_config("cpu", horizon=8, history=3, future_length=4, future_offset=1, start_padding="first")
+    lengths = [1, 6]
+    sampler = WindowSampler(_labelled_episodes(lengths), config, _identity_normalizer(3), _identity_normalizer(2))
+    assert len(sampler) == 1 + 6  # every step with an action is a current row, the first ones included
+    batch = {k: v.numpy() for k, v in sampler.sample(512, np.random.default_rng(0)).items()}
+    padding, times = batch["row_padding"], batch["obs"][..., 1]
+    pads = padding.sum(1)
+    assert set(pads.tolist()) == {0, 1, 2}  # up to history-1 rows before the episode
+    assert np.all(padding == (np.arange(config.horizon) < pads[:, None]))
+    assert np.all(batch["row_valid"][padding])  # planning in-paints them: they are known rows
+    assert np.all(times[padding] == 1) and not batch["action_valid"][padding].any()  # the first row, no action
+    t_current = times[:, config.history - 1] - 1  # the current row's time step; t0 = -pads where padded
+    assert np.all((t_current == config.history - 1 - pads)[pads > 0])
+    assert np.all(batch["stream_obs"][~batch["stream_obs_valid"]] == 0)
+
+
+def test_padding_rows_take_the_first_rows_z_and_stay_out_of_the_latent_losses():
+    config = make_config("cpu", horizon=8, history=3, future_length=4, encoder_dropout=0.0, start_padding="first")
+    sampler = WindowSampler(_labelled_episodes([2, 5]), config, _identity_normalizer(3), _identity_normalizer(2))
+    batch = sampler.sample(32, np.random.default_rng(2))
+    padding = batch["row_padding"]
+    assert padding.any() and not padding.all()
+    values = torch.arange(32 * 8, dtype=torch.float32).reshape(32, 8, 1)
+    filled = first_row_on_padding(values, padding)
+    first = values[torch.arange(32), padding.sum(1)]
+    assert torch.equal(filled[padding], first[:, None].expand(-1, 8, -1)[padding])
+    assert torch.equal(filled[~padding], values[~padding])
+    model = FutureDDModel(3, 2, config)
+    poisoned = dict(batch)  # a padding row's own future band reaches before the episode: it must not matter
+    poisoned["stream_obs"] = torch.where(batch["stream_obs_valid"][..., None], batch["stream_obs"], -1e3)
+    clean, dirty = _losses(model, batch), _losses(model, poisoned)
+    for name in ("kl_standard", "kl_prior", "diffusion", "inverse"):
+        assert dirty[name] == pytest.approx(clean[name], rel=1e-6), name
 
 
 def _losses(model, batch):

@@ -247,3 +247,19 @@ def test_collect_missing_collects_only_absent_datasets_under_the_default_root(tm
              RunSpec("dd", "Hopper", "expert", "F", 0, steps=3), RunSpec("sac_online", "Hopper", ONLINE, "D2", 0, 3)]
     script.collect_missing(specs, None)
     assert calls == [("Hopper", ["expert"], tmp_path, 0)]
+
+
+def test_a_diffusion_result_of_an_older_preset_is_not_taken_as_finished(tmp_path):
+    """A preset that changed since a run (its recorded config departs from the preset's today) is an error."""
+    from futuredd_agent.config import make_config
+
+    spec = RunSpec("futuredd", "Hopper", "medium", "D2", 0, 10)
+    path = spec.result_path(tmp_path)
+    path.parent.mkdir(parents=True)
+    current = {"class": "FutureDD", "variant": "futuredd", **make_config("cpu").to_dict()}
+    path.write_text(json.dumps({"spec": dataclasses.asdict(spec), "config": current}))
+    assert finished(spec, tmp_path)
+    older = {k: v for k, v in current.items() if k not in ("start_padding", "plan_latent")}  # before they existed
+    path.write_text(json.dumps({"spec": dataclasses.asdict(spec), "config": {**older, "beta": 0.5}}))
+    with pytest.raises(ValueError, match=r"another 'cpu' preset: .*beta was 0.5, is 0.1"):
+        finished(spec, tmp_path)
