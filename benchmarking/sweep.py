@@ -10,6 +10,8 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue as queue_module
+import threading
+import time
 import traceback
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -80,9 +82,22 @@ def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: 
     return outcome
 
 
+def _exit_with_parent(parent: int) -> None:
+    """A pool worker whose sweep was killed stops too (its run's checkpoint stays for the resume), instead of
+    training on unseen and writing its result into a sweep that has since been restarted."""
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _run_locally(jobs, workers, torch_threads, ray_address, display, outcome):
     context = mp.get_context("spawn")  # fresh interpreters: no forked torch or MuJoCo state
-    with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
+    with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context, initializer=_exit_with_parent,
+                                                           initargs=(os.getpid(),)) as pool:
         q = manager.Queue()
         pending = {pool.submit(_run_safely, spec, out, root, q, threads, commit, model_dir)
                    for spec, out, root, threads, commit, model_dir in jobs}

@@ -6,6 +6,9 @@ import json
 import queue
 import shutil
 import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 from stable_baselines3.common.callbacks import BaseCallback
@@ -263,3 +266,31 @@ def test_a_diffusion_result_of_an_older_preset_is_not_taken_as_finished(tmp_path
     path.write_text(json.dumps({"spec": dataclasses.asdict(spec), "config": {**older, "beta": 0.5}}))
     with pytest.raises(ValueError, match=r"another 'cpu' preset: .*beta was 0.5, is 0.1"):
         finished(spec, tmp_path)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_a_sweep_worker_exits_when_its_sweep_is_killed():
+    """kill -9 on a sweep must not leave its pool workers training on and writing results later."""
+    child = ("import sys, time; from benchmarking.sweep import _exit_with_parent; "
+             "_exit_with_parent(int(sys.argv[1])); print('watching', flush=True); time.sleep(120)")
+    parent = subprocess.Popen([sys.executable, "-c", "import os, subprocess, sys, time; "
+                               f"c = subprocess.Popen([sys.executable, '-c', {child!r}, str(os.getpid())]); "
+                               "print(c.pid, flush=True); time.sleep(120)"],
+                              stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+    worker = int(parent.stdout.readline())
+    assert parent.stdout.readline().strip() == "watching"  # the child shares the parent's stdout
+
+    def alive():
+        try:
+            return Path(f"/proc/{worker}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    time.sleep(1.5)
+    assert alive()  # the watch leaves a worker alone while its sweep lives
+    parent.kill()
+    parent.wait(timeout=30)
+    deadline = time.monotonic() + 15
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not alive()

@@ -1,0 +1,47 @@
+"""scripts/replan.py: saved agents re-evaluated with planning settings changed."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from agent_job import tiny_agent, tiny_episodes
+
+SCRIPT = Path(__file__).parent.parent / "scripts" / "replan.py"
+
+
+@pytest.fixture(scope="module")
+def replan():
+    spec = importlib.util.spec_from_file_location("replan", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    path = tmp_path_factory.mktemp("agents") / "hopper-medium-D2" / "futuredd" / "seed0"
+    tiny_agent(start_padding="none").learn(tiny_episodes(), total_steps=3, progress_bar=False).save(path)
+    return path
+
+
+def test_replanned_sets_planning_fields_and_inference_settings_and_refuses_the_rest(replan, saved):
+    from futuredd_agent import FutureDD
+
+    agent = replan.replanned(FutureDD.load(saved), {"start_padding": "first", "guidance_weight": 2.5})
+    assert agent.config.start_padding == "first" and agent.guidance_weight == 2.5
+    with pytest.raises(ValueError, match="not planning settings"):
+        replan.replanned(FutureDD.load(saved), {"beta": 0.5})
+    with pytest.raises(ValueError, match="start_padding must be one of"):
+        replan.replanned(FutureDD.load(saved), {"start_padding": "last"})
+
+
+def test_every_setting_plays_the_same_episodes_and_writes_its_json(replan, saved, tmp_path, capsys):
+    replan.main(["--agents", str(saved), "--env", "pomdp_envs/Hopper-D2-v0", "--episodes", "2",
+                 "--plan", "", "start_padding=first", "--out", str(tmp_path)])
+    records = {p.stem: json.loads(p.read_text()) for p in (tmp_path / "hopper-medium-D2/futuredd/seed0").glob("*.json")}
+    assert set(records) == {"as_saved", "start_padding=first"}
+    assert records["start_padding=first"]["config"]["start_padding"] == "first"
+    assert records["as_saved"]["config"]["start_padding"] == "none"
+    assert all(r["scores"]["seed"] == 1000 and len(r["scores"]["returns"]) == 2 for r in records.values())
+    assert capsys.readouterr().out.splitlines()[0] == "| agent | as saved | start_padding=first |"
