@@ -175,6 +175,19 @@ def test_agent_level_inference_settings_survive_save_and_load(episodes, tmp_path
     assert settings == (1.6, 0.5, "ddim", 2)
 
 
+def test_an_agent_saved_before_the_planning_fields_existed_loads_with_both_off(trained, tmp_path):
+    """It was trained without start padding and planned with the prior's mean: loading must keep it so."""
+    assert (trained.config.start_padding, trained.config.plan_latent) == ("first", "sample")  # the cpu preset's
+    trained.save(tmp_path / "agent")
+    path = tmp_path / "agent" / AGENT_JSON
+    meta = json.loads(path.read_text())
+    for name in ("start_padding", "plan_latent"):
+        del meta["config"][name]
+    path.write_text(json.dumps(meta))
+    loaded = FutureDD.load(tmp_path / "agent")
+    assert (loaded.config.start_padding, loaded.config.plan_latent) == ("none", "mean")
+
+
 def test_load_errors_are_clear(trained, tmp_path):
     with pytest.raises(FileNotFoundError, match="not a saved FutureDD agent"):
         FutureDD.load(tmp_path / "nothing")
