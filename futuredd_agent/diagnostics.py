@@ -75,10 +75,10 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     K/4, K/2 and K-1 (with returns); the actions are read from these channels, so a latent that raises it hurts.
     ``plan_next_obs_mse`` and ``plan_action_mse``: one plan per window from its history rows (z in-painted as
     deterministic planning does: the prior's mean, or a sample with plan_latent="sample"), against the data's
-    next observation and action (both normalized). A broken planner shows errors far above the inverse dynamics' own error on the
-    real next observation (``inverse_on_data_mse``). ``plan_with_encoder_z`` (with in-painted z): the same plans
-    with the encoder's mean on the history rows, which has seen the future: what a prior that matched the encoder
-    would give, so its distance to the first pair is the prior gap's cost.
+    next observation and action (both normalized). A broken planner shows errors far above the inverse dynamics'
+    own error on the real next observation (``inverse_on_data_mse``). ``plan_with_encoder_z`` (with in-painted
+    z): the same plans with the encoder's mean on the history rows, which has seen the future: what a prior that
+    matched the encoder would give, so its distance to the first pair is the prior gap's cost.
     """
     if agent.obs_normalizer is None:
         raise ValueError("the agent is not trained yet: learn() or load() it first")
