@@ -120,6 +120,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     if cfg.uses_latent:
         planned_z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw,
                                  sample=cfg.plan_latent == "sample").reshape(b, c, -1)
+        planned_z = first_row_on_padding(planned_z, batch["row_padding"][:, :c])  # one z, as predict repeats it
     next_obs_mse, action_mse = plan_errors(planned_z)
     real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)
     on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool))[:, 0]

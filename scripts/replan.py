@@ -75,8 +75,8 @@ def main(argv=None) -> None:
                       "scores": result.to_dict()}
             name = "/".join(slug(part) for part in Path(path).resolve().parts[-3:])  # <dataset>/<method>/<seed>
             write_json(Path(args.out) / name / f"{slug(text)}.json", record)
-            cells.append(f"{result.mean_normalized:.1f} (lengths {int(np.min(result.lengths))}–"
-                         f"{int(np.max(result.lengths))})")
+            score = "–" if result.mean_normalized is None else f"{result.mean_normalized:.1f}"  # no reference scores
+            cells.append(f"{score} (lengths {int(np.min(result.lengths))}–{int(np.max(result.lengths))})")
         print(f"| {path} | {' | '.join(cells)} |", flush=True)
 
 

@@ -192,15 +192,21 @@ def test_padding_rows_take_the_first_rows_z_and_stay_out_of_the_latent_losses():
     batch = sampler.sample(32, np.random.default_rng(2))
     padding = batch["row_padding"]
     assert padding.any() and not padding.all()
-    values = torch.arange(32 * 8, dtype=torch.float32).reshape(32, 8, 1)
-    filled = first_row_on_padding(values, padding)
-    first = values[torch.arange(32), padding.sum(1)]
-    assert torch.equal(filled[padding], first[:, None].expand(-1, 8, -1)[padding])
-    assert torch.equal(filled[~padding], values[~padding])
+    hand = torch.tensor([[True, True, False, False], [False, False, False, False], [True, False, False, False]])
+    values = torch.arange(12, dtype=torch.float32).reshape(3, 4, 1)
+    assert first_row_on_padding(values, hand)[..., 0].tolist() == [[2, 2, 2, 3], [4, 5, 6, 7], [9, 9, 10, 11]]
     model = FutureDDModel(3, 2, config)
+    seen = []  # what the denoiser gets: its history rows are in-painted, so padding rows must equal the first row
+    forward = model.unet.forward
+    model.unet.forward = lambda x, *args: seen.append(x.detach()) or forward(x, *args)
+    clean = _losses(model, batch)
+    x, first = seen[0], padding.sum(1)
+    for window in np.flatnonzero(padding.any(1).numpy()):
+        rows = x[window, : int(first[window]) + 1]
+        assert torch.equal(rows, rows[-1:].expand_as(rows)), window  # o and z alike
     poisoned = dict(batch)  # a padding row's own future band reaches before the episode: it must not matter
     poisoned["stream_obs"] = torch.where(batch["stream_obs_valid"][..., None], batch["stream_obs"], -1e3)
-    clean, dirty = _losses(model, batch), _losses(model, poisoned)
+    dirty = _losses(model, poisoned)
     for name in ("kl_standard", "kl_prior", "diffusion", "inverse"):
         assert dirty[name] == pytest.approx(clean[name], rel=1e-6), name
 
