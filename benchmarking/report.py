@@ -55,6 +55,17 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
     return sorted(row_keys, key=row_keys.get), methods, cells
 
 
+def mixed_datasets(records: list[dict]) -> dict[str, list[str]]:
+    """Rows whose runs recorded more than one dataset fingerprint (``dataset.sha256``; runs written before it
+    was recorded are left out), each with its fingerprints: their cells do not compare runs on the same data."""
+    seen: dict[str, set[str]] = defaultdict(set)
+    for record in records:
+        digest = (record.get("dataset") or {}).get("sha256")
+        if digest:
+            seen[RunSpec(**record["spec"]).row].add(digest)
+    return {row: sorted(digests) for row, digests in sorted(seen.items()) if len(digests) > 1}
+
+
 #: The comparison the table marks: FutureDD's cell gets a dagger where it beats DD's with p < SIGNIFICANCE.
 MARKED = ("futuredd", "dd")
 SIGNIFICANCE = 0.05

@@ -10,6 +10,7 @@ runs, so a run that was cut off resumes where its last checkpoint left it.
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata
 import os
 import platform
 import shutil
@@ -182,7 +183,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
         "method_label": check_method(spec.method).label,
         "config": model_config(model),
         "dataset": None if data is None else {"id": spec.dataset_id, "episodes": data.num_episodes,
-                                              "steps": data.num_steps},
+                                              "steps": data.num_steps, "sha256": data.fingerprint()},
         "scores": result.to_dict(),
         "wall_time_s": {"train": trained - start, "evaluate": end - trained, "total": end - start},
         "git_commit": commit or git_commit(),
@@ -226,6 +227,22 @@ def git_commit(root: str | Path = REPO_ROOT) -> str | None:
     return head + ("-dirty" if dirty else "")
 
 
+#: The packages whose versions a run records: MuJoCo's and torch's numerics decide a collected dataset's values
+#: and a training's, so results from other versions are not bit-comparable.
+RECORDED_PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "stable-baselines3", "minari")
+
+
 def machine(torch_threads: int) -> dict[str, Any]:
     return {"host": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
-            "cpu_count": os.cpu_count(), "torch_threads": torch_threads}
+            "cpu_count": os.cpu_count(), "torch_threads": torch_threads, "packages": package_versions()}
+
+
+def package_versions() -> dict[str, str | None]:
+    """Installed version of each of ``RECORDED_PACKAGES`` (None where it is not installed)."""
+    versions: dict[str, str | None] = {}
+    for name in RECORDED_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions

@@ -15,6 +15,7 @@ import gymnasium as gym
 import minari
 import numpy as np
 
+from offline_data.fingerprint import fingerprint
 from pomdp_envs import ObservationMask, get_mask
 
 
@@ -47,6 +48,12 @@ class MaskedDataset:
     @property
     def num_steps(self) -> int:
         return len(self.rewards)
+
+    def fingerprint(self) -> str:
+        """SHA-256 of every array, so that two runs can tell whether they trained on the same data (a dataset
+        collected again on other software may differ in its values with the same episode and step counts)."""
+        return fingerprint([self.observations, self.actions, self.rewards, self.terminations, self.truncations,
+                            self.episode_ends, self.final_observations])
 
     def episode_observations(self, i: int) -> np.ndarray:
         """Episode ``i``'s N+1 masked observations, as Minari stores them."""

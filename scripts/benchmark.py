@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from benchmarking.methods import METHODS
-from benchmarking.report import bar_chart, load_results, markdown_table, pomdp_gap_table
+from benchmarking.report import bar_chart, load_results, markdown_table, mixed_datasets, pomdp_gap_table
 from benchmarking.runs import ONLINE, RunSpec
 from benchmarking.sweep import BACKENDS, run_sweep
 from offline_data.checkpoints import dataset_version
@@ -101,6 +101,11 @@ def render(out: Path) -> str:
     """table.md: the scores, then the POMDP gap where DD ran on the full state (mask F) too; one plot per task."""
     records = load_results(out)
     parts = [markdown_table(records)]
+    mixed = mixed_datasets(records)
+    if mixed:  # said in the table, where a reader of the numbers sees it
+        parts.append("**Warning: runs of these rows trained on different data** (their datasets' fingerprints "
+                     "differ; collected again on other software?): " + "; ".join(
+                         f"{row}: {', '.join(d[:12] for d in digests)}" for row, digests in mixed.items()))
     with contextlib.suppress(ValueError):  # no DD on F yet: no gap to show
         parts.append(pomdp_gap_table(records))
     (out / "table.md").write_text("\n\n".join(parts) + "\n")

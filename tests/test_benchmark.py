@@ -11,10 +11,11 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from benchmarking import sweep
-from benchmarking.report import load_results, markdown_table
+from benchmarking.report import load_results, markdown_table, mixed_datasets
 from benchmarking.runs import ONLINE, REPO_ROOT, RunSpec, finished, git_commit, run_one
 from benchmarking.sweep import run_sweep
 
@@ -35,6 +36,10 @@ def test_sweep_writes_one_json_per_run_skips_them_on_rerun_and_renders(tiny_hopp
     assert len(record["scores"]["returns"]) == 2 and record["wall_time_s"]["total"] > 0
     assert record["git_commit"] == git_commit() and record["machine"]["torch_threads"] == 1  # None from an sdist
     assert record["config"]["class"] == "TD3BC" and record["config"]["alpha"] == 0.0
+    other = json.loads(specs[1].result_path(tmp_path).read_text())
+    assert len(record["dataset"]["sha256"]) == 64 and other["dataset"]["sha256"] == record["dataset"]["sha256"]
+    assert record["machine"]["packages"]["torch"] == torch.__version__
+    assert not mixed_datasets(load_results(tmp_path))
     mtime = specs[0].result_path(tmp_path).stat().st_mtime_ns
 
     again = run_sweep(specs, tmp_path, root, workers=2, progress=False)
@@ -105,6 +110,16 @@ def test_online_methods_take_no_dataset_and_get_one_run_per_seed():
     assert [(s.method, s.kind, s.seed) for s in specs if s.seed == 0] == [
         ("dd", "medium-replay", 0), ("dd", "medium", 0), ("dd", "medium-expert", 0), ("sac_online", ONLINE, 0)]
     assert len(specs) == 8
+
+
+def test_rows_whose_runs_trained_on_different_data_are_named():
+    def record(method, seed, digest, task="Hopper"):
+        spec = RunSpec(method, task, "medium", "D2", seed, steps=1)
+        return {"spec": spec.__dict__, "scores": {"mean_normalized": 1.0}, "dataset": {"sha256": digest}}
+
+    records = [record("dd", 0, "a" * 64), record("futuredd", 0, "a" * 64), record("dd", 1, "b" * 64),
+               record("dd", 0, "c" * 64, task="Walker2d"), {**record("dd", 1, None, task="Walker2d")}]
+    assert mixed_datasets(records) == {"hopper-medium (D2)": ["a" * 64, "b" * 64]}
 
 
 def test_table_bolds_the_best_mean_and_reports_mean_and_std_over_seeds():
