@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -40,21 +41,37 @@ def best_runs(records: list[dict], kinds, methods) -> dict[str, tuple[dict, list
             for name, runs in sorted(cells.items())}
 
 
-def export(records: list[dict], agents: Path, out: Path, kinds, methods) -> list[dict]:
+def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_missing: bool = False) -> list[dict]:
+    """Export each cell's best seed into ``out``; an export already there of the same run is kept when its agent
+    is no longer saved (``agents`` is a scratch folder a session may lose; ``out`` is committed), so a sweep that
+    spans sessions can export as its runs land. A cell whose best run is neither saved nor exported is an error,
+    or with ``allow_missing`` is left out and named in the printed list and README.md."""
     from futuredd_agent import FutureDD
 
-    index = []
-    for name, (record, scores) in best_runs(records, kinds, methods).items():
-        source = agents / record["run_id"]
-        if not source.is_dir():
-            raise FileNotFoundError(f"{source} holds no saved agent for {record['run_id']}: rerun the benchmark "
-                                    f"with --save-agents {agents}")
-        FutureDD.load(source).save(out / name, inference_only=True)
+    shipped = {item["name"]: item for item in read_index(out)}
+    cells = best_runs(records, kinds, methods)
+    saved = {name for name, (record, _) in cells.items() if (agents / record["run_id"]).is_dir()}
+    kept = {name for name, (record, _) in cells.items()
+            if shipped.get(name, {}).get("run_id") == record["run_id"] and (out / name / "agent.json").exists()}
+    missing = [{"name": name, "run_id": record["run_id"], "mean_normalized": record["scores"]["mean_normalized"]}
+               for name, (record, _) in cells.items() if name not in saved | kept]
+    if missing and not allow_missing:  # checked before anything is written
+        raise FileNotFoundError(f"no saved agent under {agents} and no export in {out} for the best runs "
+                                + ", ".join(m["run_id"] for m in missing)
+                                + f": rerun them with --save-agents {agents} (or pass --allow-missing)")
+    index = [item for name, item in shipped.items() if name not in cells]  # other cells' exports stay
+    for name, (record, scores) in cells.items():
+        if name in saved:
+            FutureDD.load(agents / record["run_id"]).save(out / name, inference_only=True)
+        elif name not in kept:
+            shutil.rmtree(out / name, ignore_errors=True)  # an earlier best's export is not this cell's best
+            continue
         index.append({"name": name, "run_id": record["run_id"], "seed": record["spec"]["seed"],
                       "gradient_steps": record["spec"]["steps"], "env_id": f"pomdp_envs/{record['spec']['task']}-"
                                                                           f"{record['spec']['mask']}-v0",
                       "mean_normalized": record["scores"]["mean_normalized"], "seed_scores": scores,
                       "git_commit": record.get("git_commit")})
+    index.sort(key=lambda item: item["name"])
     write_json(out / "index.json", index)
     lines = ["# Pretrained agents", "", "The best seed of each cell, planning (EMA) weights only. Play one with "
              "`python scripts/enjoy.py pretrained/<name>`.", "",
@@ -65,8 +82,18 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods) -> list
         lines.append(f"| {item['name']} | {item['env_id']} | {item['gradient_steps']} | {item['seed']} | "
                      f"{item['mean_normalized']:.1f} | {np.mean(s):.1f} ± {np.std(s, ddof=1) if len(s) > 1 else 0:.1f}"
                      f" (n={len(s)}) | {item['git_commit']} |")
+    if missing:
+        lines += ["", "Not shipped yet: the best seed's agent was not kept (rerun it with `scripts/benchmark.py "
+                  "--save-agents`, then export again): " + ", ".join(
+                      f"{m['run_id']} ({m['mean_normalized']:.1f})" for m in missing) + "."]
     (out / "README.md").write_text("\n".join(lines) + "\n")
     return index
+
+
+def read_index(out: Path) -> list[dict]:
+    """The exports already in ``out`` (none without an index.json)."""
+    path = out / "index.json"
+    return json.loads(path.read_text()) if path.exists() else []
 
 
 def main(argv=None) -> None:
@@ -76,8 +103,11 @@ def main(argv=None) -> None:
     parser.add_argument("--kinds", nargs="+", default=["medium-expert"])
     parser.add_argument("--methods", nargs="+", default=["futuredd", "dd"], choices=list(DIFFUSION_METHODS))
     parser.add_argument("--out", default="pretrained")
+    parser.add_argument("--allow-missing", action="store_true",
+                        help="leave out (and name) cells whose best run's agent is neither saved nor exported")
     args = parser.parse_args(argv)
-    index = export(load_results(args.results), Path(args.agents), Path(args.out), args.kinds, args.methods)
+    index = export(load_results(args.results), Path(args.agents), Path(args.out), args.kinds, args.methods,
+                   args.allow_missing)
     print(json.dumps(index, indent=2))
 
 

@@ -2,11 +2,13 @@
 weights only, which FutureDD.load and enjoy.py take."""
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from safetensors.torch import load_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
@@ -41,3 +43,21 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
     assert np.array_equal(source.predict(obs)[0], loaded.predict(obs)[0])
     assert enjoy.main([str(shipped), "--max-steps", "3"]) == 0
     assert "return" in capsys.readouterr().out
+
+    # A later session has lost the agents folder: the shipped export of the same run is kept.
+    shutil.rmtree(agents)
+    weights = (shipped / "weights.safetensors").read_bytes()
+    assert export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"]) == index
+    assert (shipped / "weights.safetensors").read_bytes() == weights
+
+    # A better seed lands without its agent: an error that writes nothing, or with allow_missing the stale export
+    # (no longer the best) goes and the cell is named as not shipped.
+    better = {**records[best], "run_id": records[best]["run_id"].replace(f"seed{best}", "seed7"),
+              "spec": {**records[best]["spec"], "seed": 7},
+              "scores": {**records[best]["scores"], "mean_normalized": records[best]["scores"]["mean_normalized"] + 1}}
+    with pytest.raises(FileNotFoundError, match="seed7"):
+        export_pretrained.export([*records.values(), better], agents, out, ["medium"], ["dd"])
+    assert (shipped / "weights.safetensors").read_bytes() == weights
+    assert export_pretrained.export([*records.values(), better], agents, out, ["medium"], ["dd"],
+                                    allow_missing=True) == []
+    assert not shipped.exists() and "seed7" in (out / "README.md").read_text()
