@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -84,6 +85,7 @@ class FutureDD:
         self.guidance_weight = self.config.guidance_weight
         self.sampler = self.config.sampler
         self.sampling_steps = self.config.sampling_steps_of(self.sampler)
+        self._stateless_calls = 0  # predict calls in a row without a state: a loop that drops it plans blind
 
     @staticmethod
     def _action_normalizer(space: gym.spaces.Box) -> Normalizer:
@@ -217,6 +219,16 @@ class FutureDD:
             torch._foreach_lerp_(ema, online, 1 - cfg.ema_decay)
 
     # ---------------------------------------------------------------- inference
+    def _warn_if_stateless(self, state: AgentState | None) -> None:
+        """Warn once when a second call in a row comes without a state: each such call starts a new episode, with
+        no history and no future latent from it (SB3's ``evaluate_policy`` passes the state back, as it should)."""
+        self._stateless_calls = self._stateless_calls + 1 if state is None else 0
+        if self._stateless_calls == 2 and self.config.history > 1:
+            warnings.warn("FutureDD.predict was called twice in a row without state: each such call plans as an "
+                          "episode's first step, with no history. Pass the state that predict returns "
+                          "(`action, state = agent.predict(obs, state=state, episode_start=done)`)",
+                          UserWarning, stacklevel=3)
+
     def predict(self, observation: np.ndarray, state: AgentState | None = None,
                 episode_start: np.ndarray | None = None, deterministic: bool = True,
                 target_return: float | None = None, guidance_weight: float | None = None,
@@ -231,6 +243,7 @@ class FutureDD:
         obs, single = self._check_observation(observation)
         n, cfg = obs.shape[0], self.config
         history, lengths, seeds, calls, plans = (a.copy() for a in self._check_state(state, n))
+        self._warn_if_stateless(state)
         starts = np.ones(n, dtype=bool) if state is None else np.zeros(n, dtype=bool)
         if episode_start is not None:
             flags = np.asarray(episode_start, dtype=bool).reshape(-1)

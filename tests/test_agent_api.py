@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -48,6 +49,23 @@ def test_same_seed_same_weights_and_different_seed_differs(episodes):
     c = _weights(tiny_agent(seed=4).learn(episodes, total_steps=6, progress_bar=False))
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+def test_a_loop_that_drops_the_state_is_warned_once_and_one_that_passes_it_is_not(episodes):
+    agent = tiny_agent().learn(episodes, total_steps=2, progress_bar=False)
+    obs = gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=0)[0]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        state = None
+        for _ in range(3):
+            _, state = agent.predict(obs, state=state)
+        agent.predict(obs)  # one stateless call, as at the start of each evaluate_policy
+        assert not caught
+        for _ in range(3):
+            agent.predict(obs)
+    assert [str(w.message).split(":")[0] for w in caught] == ["FutureDD.predict was called twice in a row without "
+                                                             "state"]
+    assert caught[0].filename == __file__  # points at the caller's line
 
 
 @pytest.mark.parametrize("variant", ["futuredd", "dd", "futuredd_wor"])
