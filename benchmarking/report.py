@@ -5,6 +5,7 @@ mean normalized score, the best of a row in bold) and a grouped bar chart.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -172,3 +173,22 @@ def bar_chart(records: list[dict], path: str | Path, title: str = "") -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def render_results(out: str | Path) -> str:
+    """table.md: the scores, then the POMDP gap where DD ran on the full state (mask F) too; one plot per task."""
+    out = Path(out)
+    records = load_results(out)
+    parts = [markdown_table(records)]
+    mixed = mixed_datasets(records)
+    if mixed:  # said in the table, where a reader of the numbers sees it
+        parts.append("**Warning: runs of these rows trained on different data** (their datasets' fingerprints "
+                     "differ; collected again on other software?): " + "; ".join(
+                         f"{row}: {', '.join(d[:12] for d in digests)}" for row, digests in mixed.items()))
+    with contextlib.suppress(ValueError):  # no DD on F yet: no gap to show
+        parts.append(pomdp_gap_table(records))
+    (out / "table.md").write_text("\n\n".join(parts) + "\n")
+    tasks = sorted({r["spec"]["task"] for r in records})
+    plots = [bar_chart([r for r in records if r["spec"]["task"] == task], out / f"scores_{task.lower()}.png",
+                       title=task) for task in tasks]
+    return "\n\n".join(parts) + f"\n\ntable: {out / 'table.md'}\nplots: " + ", ".join(map(str, plots))

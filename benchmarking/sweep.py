@@ -7,6 +7,7 @@ display: runs done and left, and a bar per running run.
 
 from __future__ import annotations
 
+import argparse
 import multiprocessing as mp
 import os
 import queue as queue_module
@@ -16,10 +17,13 @@ import traceback
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta
 from pathlib import Path
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from benchmarking.methods import check_method
+from benchmarking.report import load_results
 from benchmarking.runs import RunSpec, finished, git_commit, prune_checkpoint_dirs, run_one
 
 BACKENDS = ("local", "ray")
@@ -30,6 +34,14 @@ class SweepOutcome:
     skipped: list[str] = field(default_factory=list)
     completed: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)  # run id -> traceback
+    deferred: list[str] = field(default_factory=list)  # not started: expected to end past ``finish_by``
+
+    def summary(self) -> str:
+        return (f"{len(self.completed)} runs done, {len(self.skipped)} skipped (already done), {len(self.failed)} "
+                f"failed, {len(self.deferred)} not started (would end after the finish time)")
+
+#: What ``_run_safely`` returns in place of a traceback for a run it did not start.
+DEFERRED = "deferred"
 
 
 class _QueueReporter:
@@ -43,7 +55,11 @@ class _QueueReporter:
 
 
 def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads: int, commit: str | None,
-                model_dir: str | None = None):
+                model_dir: str | None = None, start_by: float | None = None):
+    """``(run id, None)`` when the run finished, its traceback when it failed, DEFERRED when it was not started
+    because a worker reached it after ``start_by`` (epoch seconds)."""
+    if start_by is not None and time.time() > start_by:
+        return spec.run_id, DEFERRED
     try:
         run_one(spec, results_dir, datasets_root, _QueueReporter(q), torch_threads, commit, model_dir)
         return spec.run_id, None
@@ -53,10 +69,14 @@ def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads
 
 def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: str | Path | None = None, *,
               backend: str = "local", workers: int = 2, torch_threads: int = 1, ray_address: str | None = None,
-              progress: bool = True, model_dirs: dict[str, str | Path] | None = None) -> SweepOutcome:
+              progress: bool = True, model_dirs: dict[str, str | Path] | None = None,
+              finish_by: float | None = None) -> SweepOutcome:
     """Run every spec without a result in ``results_dir``; finished runs are skipped.
 
-    ``model_dirs``: run id -> where that run saves its trained model (runs not listed save none)."""
+    ``model_dirs``: run id -> where that run saves its trained model (runs not listed save none).
+    ``finish_by`` (epoch seconds): a run is not started when it would end after it, by the longest wall time of
+    the finished runs like it (``expected_seconds``); a run with none like it starts. For a machine that goes
+    away at a known time, where a run cut off would lose its checkpoint with the machine."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
     if workers < 1 or torch_threads < 1:
@@ -75,11 +95,62 @@ def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: 
             runner = _run_on_ray if backend == "ray" else _run_locally
             # The commit is taken now: the checkout may move on while the sweep runs.
             commit, model_dirs = git_commit(), model_dirs or {}
-            jobs = [(spec, results_dir, datasets_root, torch_threads, commit,
-                     str(model_dirs[spec.run_id]) if spec.run_id in model_dirs else None) for spec in todo]
+            records = load_results(results_dir) if finish_by is not None else []
+            jobs = [dict(spec=spec, results_dir=results_dir, datasets_root=datasets_root, torch_threads=torch_threads,
+                         commit=commit, model_dir=str(model_dirs[spec.run_id]) if spec.run_id in model_dirs else None,
+                         start_by=_start_by(finish_by, expected_seconds(spec, records))) for spec in todo]
             runner(jobs, workers, torch_threads, ray_address, display, outcome)
     prune_checkpoint_dirs(results_dir)
     return outcome
+
+
+def finish_time(text: str) -> float:
+    """``HH:MM`` (local time, today or, once past, tomorrow) or an ISO date and time, as epoch seconds."""
+    try:
+        clock = datetime.strptime(text, "%H:%M").time()
+    except ValueError:
+        try:
+            return datetime.fromisoformat(text).timestamp()
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected HH:MM or an ISO date and time; got {text!r}") from None
+    now = datetime.now()
+    moment = datetime.combine(now.date(), clock)
+    return (moment if moment > now else moment + timedelta(days=1)).timestamp()
+
+
+def expected_seconds(spec: RunSpec, records: list[dict]) -> float | None:
+    """The longest total wall time among finished runs of ``spec``'s method and steps: those on the same kind
+    and mask where there are any (episode lengths, and so evaluation, differ by dataset), else any; None
+    without one."""
+    alike = [r for r in records if r["spec"]["method"] == spec.method and r["spec"]["steps"] == spec.steps
+             and "wall_time_s" in r]
+    same = [r for r in alike if (r["spec"]["kind"], r["spec"]["mask"]) == (spec.kind, spec.mask)]
+    return max((r["wall_time_s"]["total"] for r in same or alike), default=None)
+
+
+def _start_by(finish_by: float | None, expected: float | None) -> float | None:
+    return None if finish_by is None or expected is None else finish_by - expected
+
+
+def collect_missing(specs: Sequence[RunSpec], root) -> None:
+    """Collect the datasets that ``specs``' offline runs read and ``root`` lacks (``root``: as ``--root``)."""
+    from offline_data.build import build_datasets, format_built
+    from offline_data.minari_write import check_absent, datasets_root
+
+    root = datasets_root(root)  # --root, else $MINARI_DATASETS_PATH, else Minari's default
+    wanted: dict[tuple[str, int], list[str]] = {}
+    for spec in specs:
+        if not check_method(spec.method).offline:
+            continue
+        try:
+            check_absent(spec.dataset_id, root, force=False)
+        except FileExistsError:
+            continue
+        kinds = wanted.setdefault((spec.task, spec.dataset_version), [])
+        if spec.kind not in kinds:
+            kinds.append(spec.kind)
+    for (task, version), kinds in wanted.items():
+        print(format_built(build_datasets(task, kinds, root=root, version=version)))
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -99,8 +170,7 @@ def _run_locally(jobs, workers, torch_threads, ray_address, display, outcome):
     with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context, initializer=_exit_with_parent,
                                                            initargs=(os.getpid(),)) as pool:
         q = manager.Queue()
-        pending = {pool.submit(_run_safely, spec, out, root, q, threads, commit, model_dir)
-                   for spec, out, root, threads, commit, model_dir in jobs}
+        pending = {pool.submit(_run_safely, q=q, **job) for job in jobs}
         while pending:
             done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
             display.drain(q)
@@ -123,8 +193,7 @@ def _run_on_ray(jobs, workers, torch_threads, ray_address, display, outcome):
     try:
         q = Queue()
         task = ray.remote(num_cpus=torch_threads)(_run_safely)
-        pending = [task.remote(spec, out, root, q, threads, commit, model_dir)
-                   for spec, out, root, threads, commit, model_dir in jobs]
+        pending = [task.remote(q=q, **job) for job in jobs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
             display.drain(q)
@@ -168,6 +237,8 @@ class _Display:
         self.progress.advance(self.overall)
         if error is None:
             outcome.completed.append(run_id)
+        elif error == DEFERRED:
+            outcome.deferred.append(run_id)
         else:
             outcome.failed[run_id] = error
             self.progress.console.print(f"[red]run {run_id} failed[/red]:\n{error}")

@@ -16,15 +16,14 @@ first with scripts/collect_datasets.py's defaults.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 import time
 from pathlib import Path
 
 from benchmarking.methods import METHODS
-from benchmarking.report import bar_chart, load_results, markdown_table, mixed_datasets, pomdp_gap_table
+from benchmarking.report import render_results
 from benchmarking.runs import ONLINE, RunSpec
-from benchmarking.sweep import BACKENDS, run_sweep
+from benchmarking.sweep import BACKENDS, collect_missing, finish_time, run_sweep
 from offline_data.checkpoints import dataset_version
 from offline_data.collect import KINDS
 from pomdp_envs.cli import HelpFormatter
@@ -54,6 +53,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--save-agents", default=None,
                         help="keep every run's trained agent under this folder, as <folder>/<run id>; "
                              "scripts/export_pretrained.py ships the best ones")
+    parser.add_argument("--finish-by", type=finish_time, default=None, metavar="TIME",
+                        help="start no run that would end after TIME (HH:MM, the next one to come, or an ISO "
+                             "date and time), judged by the longest wall time of the finished runs like it: for a "
+                             "machine that goes away at a known time, taking a cut-off run's checkpoint with it")
     parser.add_argument("--report-only", action="store_true", help="only render the table and plot")
     parser.add_argument("--no-progress", action="store_true")
     return parser.parse_args(argv)
@@ -77,44 +80,6 @@ def specs_from(args: argparse.Namespace) -> list[RunSpec]:
     return specs
 
 
-def collect_missing(specs: list[RunSpec], root) -> None:
-    from offline_data.build import build_datasets, format_built
-    from offline_data.minari_write import check_absent, datasets_root
-
-    root = datasets_root(root)  # --root, else $MINARI_DATASETS_PATH, else Minari's default
-    wanted: dict[tuple[str, int], list[str]] = {}
-    for spec in specs:
-        if not METHODS[spec.method].offline:
-            continue
-        try:
-            check_absent(spec.dataset_id, root, force=False)
-        except FileExistsError:
-            continue
-        kinds = wanted.setdefault((spec.task, spec.dataset_version), [])
-        if spec.kind not in kinds:
-            kinds.append(spec.kind)
-    for (task, version), kinds in wanted.items():
-        print(format_built(build_datasets(task, kinds, root=root, version=version)))
-
-
-def render(out: Path) -> str:
-    """table.md: the scores, then the POMDP gap where DD ran on the full state (mask F) too; one plot per task."""
-    records = load_results(out)
-    parts = [markdown_table(records)]
-    mixed = mixed_datasets(records)
-    if mixed:  # said in the table, where a reader of the numbers sees it
-        parts.append("**Warning: runs of these rows trained on different data** (their datasets' fingerprints "
-                     "differ; collected again on other software?): " + "; ".join(
-                         f"{row}: {', '.join(d[:12] for d in digests)}" for row, digests in mixed.items()))
-    with contextlib.suppress(ValueError):  # no DD on F yet: no gap to show
-        parts.append(pomdp_gap_table(records))
-    (out / "table.md").write_text("\n\n".join(parts) + "\n")
-    tasks = sorted({r["spec"]["task"] for r in records})
-    plots = [bar_chart([r for r in records if r["spec"]["task"] == task], out / f"scores_{task.lower()}.png",
-                       title=task) for task in tasks]
-    return "\n\n".join(parts) + f"\n\ntable: {out / 'table.md'}\nplots: " + ", ".join(map(str, plots))
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     out = Path(args.out)
@@ -126,12 +91,11 @@ def main(argv=None) -> int:
         model_dirs = {s.run_id: Path(args.save_agents) / s.run_id for s in specs} if args.save_agents else None
         outcome = run_sweep(specs, out, args.root, backend=args.backend, workers=args.workers,
                             torch_threads=args.threads, ray_address=args.ray_address, progress=not args.no_progress,
-                            model_dirs=model_dirs)
-        print(f"{len(outcome.completed)} runs done, {len(outcome.skipped)} skipped (already done), "
-              f"{len(outcome.failed)} failed, in {time.perf_counter() - start:.0f} s")
+                            model_dirs=model_dirs, finish_by=args.finish_by)
+        print(f"{outcome.summary()}, in {time.perf_counter() - start:.0f} s")
         if outcome.failed:
             print("failed: " + ", ".join(outcome.failed), file=sys.stderr)
-    print(render(out))
+    print(render_results(out))
     return 1 if not args.report_only and outcome.failed else 0
 
 

@@ -17,6 +17,7 @@ import benchmark  # noqa: E402
 import enjoy  # noqa: E402
 import export_pretrained  # noqa: E402
 
+from benchmarking.report import load_results  # noqa: E402
 from futuredd_agent import FutureDD  # noqa: E402
 
 
@@ -27,7 +28,7 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
                            "--steps", "3", "--episodes", "2", "--out", str(results), "--root", str(root),
                            "--save-agents", str(agents), "--workers", "1", "--no-progress",
                            "--dataset-version", "0"]) == 0  # the version tiny_hopper wrote
-    records = {r["spec"]["seed"]: r for r in benchmark.load_results(results)}
+    records = {r["spec"]["seed"]: r for r in load_results(results)}
     assert all((agents / r["run_id"] / "agent.json").exists() for r in records.values())
 
     index = export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"])

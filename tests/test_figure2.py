@@ -1,0 +1,39 @@
+"""The Figure-2 grid: what issue 12's sweep runs, and that the committed results are runs of it."""
+
+from collections import Counter
+from pathlib import Path
+
+from benchmarking import figure2
+from benchmarking.report import load_results
+from benchmarking.runs import ONLINE, RunSpec, finished
+
+RESULTS = Path(__file__).resolve().parent.parent / "results" / "figure2"
+
+
+def test_the_grid_is_seed_major_with_full_state_dd_on_three_seeds_and_the_online_row_last():
+    specs = figure2.figure2_specs()
+    cells = len(figure2.TASKS) * len(figure2.KINDS)
+    offline_per_seed = cells * (len(figure2.DIFFUSION) + len(figure2.BASELINES))
+    assert len(specs) == (len(figure2.SEEDS) * offline_per_seed + figure2.FULL_STATE_SEEDS * cells
+                          + len(figure2.SEEDS) * len(figure2.TASKS))
+    assert len({s.run_id for s in specs}) == len(specs)
+    offline = [s for s in specs if s.kind != ONLINE]
+    assert [s.seed for s in offline] == sorted(s.seed for s in offline)  # seed-major
+    assert all(s.kind == ONLINE for s in specs[len(offline):])
+    full = [s for s in specs if s.mask == figure2.FULL_STATE_MASK]
+    assert {s.method for s in full} == {"dd"} and {s.seed for s in full} == set(range(figure2.FULL_STATE_SEEDS))
+    steps = Counter((s.method, s.steps) for s in offline)
+    assert {m for m, n in steps if n == figure2.DIFFUSION_STEPS} == set(figure2.DIFFUSION)
+    assert {m for m, n in steps if n == figure2.BASELINE_STEPS} == set(figure2.BASELINES)
+    assert all(s.eval_episodes == 10 and s.preset == "cpu" and not s.config for s in specs)
+
+
+def test_every_committed_figure2_result_is_a_finished_run_of_the_grid():
+    """The sweep skips them rather than running them again, and none was trained under another preset."""
+    grid = {s.run_id: s for s in figure2.figure2_specs()}
+    records = load_results(RESULTS)
+    assert records, f"no results under {RESULTS}"
+    for record in records:
+        spec = RunSpec(**record["spec"])
+        assert spec.run_id in grid, f"{spec.run_id} is not a run of the Figure-2 grid"
+        assert finished(grid[spec.run_id], RESULTS)
