@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.metadata
+import json
 import os
 import platform
 import shutil
@@ -24,6 +25,7 @@ from typing import Any
 
 from benchmarking.methods import DIFFUSION_METHODS, check_method
 from futuredd_agent.config import FutureDDConfig, make_config, parse_overrides
+from offline_data.safe_io import write_json
 
 #: ``report(run_id, phase, done, total)``: how a run tells the sweep where it is.
 Reporter = Callable[[str, str, int, int], None]
@@ -157,10 +159,15 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     from benchmarking.methods import model_config, train_method
     from offline_data.loading import load_masked
     from offline_data.minari_write import minari_root
-    from offline_data.safe_io import write_json
 
     torch.set_num_threads(torch_threads)
-    say = (lambda phase, done, total: report(spec.run_id, phase, done, total)) if report else None
+    clock = _AttemptClock(spec.checkpoint_path(results_dir))
+
+    def say(phase: str, done: int, total: int) -> None:
+        clock.save(phase)
+        if report:
+            report(spec.run_id, phase, done, total)
+
     start = time.perf_counter()
     data = None
     if check_method(spec.method).offline:
@@ -168,14 +175,14 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
             data = load_masked(spec.dataset_id, spec.env_id)
     checkpoint_dir = spec.checkpoint_path(results_dir)
     model = train_method(spec.method, spec.env_id, data, spec.steps, spec.seed, spec.preset,
-                         progress=(lambda d, t: say("train", d, t)) if say else None, checkpoint_dir=checkpoint_dir,
+                         progress=lambda d, t: say("train", d, t), checkpoint_dir=checkpoint_dir,
                          overrides=spec.overrides())
     trained = time.perf_counter()
     if model_dir is not None:
         model.save(model_dir)
     result = evaluate(model, spec.env_id, spec.eval_episodes, seed=spec.episode_seed, ref_scores=data,
                       max_episode_steps=spec.max_episode_steps,
-                      progress=(lambda d, t: say("evaluate", d, t)) if say else False)
+                      progress=lambda d, t: say("evaluate", d, t))
     end = time.perf_counter()
     record = {
         "run_id": spec.run_id,
@@ -185,7 +192,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
         "dataset": None if data is None else {"id": spec.dataset_id, "episodes": data.num_episodes,
                                               "steps": data.num_steps, "sha256": data.fingerprint()},
         "scores": result.to_dict(),
-        "wall_time_s": {"train": trained - start, "evaluate": end - trained, "total": end - start},
+        "wall_time_s": clock.wall_times(trained - start, end - trained),
         "git_commit": commit or git_commit(),
         **({"model_dir": str(model_dir)} if model_dir is not None else {}),
         "machine": machine(torch_threads),
@@ -193,7 +200,40 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     }
     write_json(spec.result_path(results_dir), record)
     shutil.rmtree(checkpoint_dir, ignore_errors=True)
+    clock.path.unlink(missing_ok=True)
     return record
+
+
+class _AttemptClock:
+    """A run's wall time over every attempt at it: a run cut off and resumed from its checkpoint counts the time
+    its earlier attempts spent too (kept beside the checkpoint, ``<run id>.time.json``, as the run reports
+    progress), so its record says what the run cost, not what its last attempt did."""
+
+    def __init__(self, checkpoint_dir: Path):
+        self.path = checkpoint_dir.with_name(checkpoint_dir.name + ".time.json")
+        self.start = time.perf_counter()
+        self.earlier = {"train": 0.0, "other": 0.0, "attempts": 0}
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            saved = json.loads(self.path.read_text())
+            self.earlier = {key: type(self.earlier[key])(saved[key]) for key in self.earlier}
+        self.train_seconds = 0.0
+
+    def save(self, phase: str) -> None:
+        """The time so far, this attempt's included (training time is what a phase "train" report has seen)."""
+        now = time.perf_counter() - self.start
+        if phase == "train":
+            self.train_seconds = now
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(self.path, {"train": self.earlier["train"] + self.train_seconds,
+                               "other": self.earlier["other"] + now - self.train_seconds,
+                               "attempts": self.earlier["attempts"] + 1})
+
+    def wall_times(self, train: float, evaluate: float) -> dict[str, float | int]:
+        """This attempt's train and evaluation seconds plus the earlier attempts' (their time not spent training,
+        an evaluation cut off say, counts in the total alone)."""
+        earlier = self.earlier
+        return {"train": earlier["train"] + train, "evaluate": evaluate,
+                "total": earlier["train"] + earlier["other"] + train + evaluate, "attempts": earlier["attempts"] + 1}
 
 
 def prune_checkpoint_dirs(results_dir: str | Path) -> None:

@@ -202,7 +202,7 @@ def test_a_sweep_cut_mid_training_resumes_the_run_from_its_checkpoint(tiny_hoppe
     learn = OfflineAlgorithm.learn
 
     def checkpoint_every_2_and_cut_at_3(self, *args, **kwargs):
-        return learn(self, *args, **{**kwargs, "checkpoint_every": 2, "callback": _CutAt(3)})
+        return learn(self, *args, **{**kwargs, "checkpoint_every": 2, "callback": [kwargs["callback"], _CutAt(3)]})
 
     monkeypatch.setattr(OfflineAlgorithm, "learn", checkpoint_every_2_and_cut_at_3)
     with pytest.raises(_Cut):
@@ -210,6 +210,9 @@ def test_a_sweep_cut_mid_training_resumes_the_run_from_its_checkpoint(tiny_hoppe
     monkeypatch.undo()
     checkpoint = spec.checkpoint_path(tmp_path / "cut")
     assert json.loads((checkpoint / "trainer.json").read_text())["step"] == 2
+    clock = checkpoint.with_name(checkpoint.name + ".time.json")
+    first = json.loads(clock.read_text())
+    assert first["attempts"] == 1 and first["train"] > 0
 
     reports = []
 
@@ -227,7 +230,11 @@ def test_a_sweep_cut_mid_training_resumes_the_run_from_its_checkpoint(tiny_hoppe
     assert train[0] == 2 and train[-1] == 6  # it started at its checkpoint's step, not at 0
     resumed = json.loads(spec.result_path(tmp_path / "cut").read_text())
     assert resumed["scores"]["returns"] == straight["scores"]["returns"]  # TD3+BC resumes bit-exactly
-    assert not checkpoint.exists()
+    assert not checkpoint.exists() and not clock.exists()
+    wall = resumed["wall_time_s"]  # both attempts' time
+    assert wall["attempts"] == 2 and wall["train"] > first["train"]
+    assert wall["total"] >= wall["train"] + wall["evaluate"] + first["other"] - 1e-9
+    assert straight["wall_time_s"]["attempts"] == 1
 
 
 def test_git_commit_is_null_without_git_or_outside_a_checkout(tmp_path, monkeypatch):
