@@ -26,7 +26,6 @@ from baselines.persistence import (
 )
 from futuredd_agent.agent import init_callback
 from futuredd_agent.checkpoint import check_same_mask, read_json
-from offline_data.fingerprint import fingerprint
 from offline_data.loading import MaskedDataset, load_masked
 from offline_data.safe_io import recover
 
@@ -39,12 +38,6 @@ def dataset_arrays(dataset, mask=None) -> MaskedDataset:
     if isinstance(dataset, MaskedDataset):
         return dataset
     return load_masked(dataset, mask)
-
-
-def dataset_fingerprint(data: MaskedDataset) -> str:
-    """The fingerprint of masked data (``offline_data.fingerprint``), which a training state records."""
-    return fingerprint([data.observations, data.actions, data.rewards, data.terminations, data.truncations,
-                        data.episode_starts, data.episode_ends, data.final_observations])
 
 
 def replay_buffer_from(data: MaskedDataset, observation_space: gym.spaces.Box, action_space: gym.spaces.Box,
@@ -151,7 +144,7 @@ class OfflineAlgorithm:
         save_training_state(self, directory, {
             "step": step, "num_timesteps": int(self.num_timesteps), "n_updates": int(self._n_updates),
             "kwargs": self._saved_kwargs(), "dataset_steps": int(data.num_steps),
-            "dataset": dataset_fingerprint(data),
+            "dataset": data.fingerprint(),
             "obs_mean": self.obs_mean.tolist(), "obs_std": self.obs_std.tolist()})
 
     def _resume(self, directory: Path, data: MaskedDataset) -> int:
@@ -161,10 +154,10 @@ class OfflineAlgorithm:
         if saved.get("kwargs") != kwargs:
             raise ValueError(f"the training state in {directory} was made with {saved.get('kwargs')}; this run "
                              f"has {kwargs}: use another checkpoint_dir")
-        if saved.get("dataset") != dataset_fingerprint(data):
+        if saved.get("dataset") != data.fingerprint():
             raise ValueError(f"the training state in {directory} was made on another dataset (fingerprint "
                              f"{saved.get('dataset')}, {saved.get('dataset_steps')} steps; this one's is "
-                             f"{dataset_fingerprint(data)}, {data.num_steps} steps): use another checkpoint_dir")
+                             f"{data.fingerprint()}, {data.num_steps} steps): use another checkpoint_dir")
         progress = load_training_state(self, directory)
         self.num_timesteps, self._n_updates = progress["num_timesteps"], progress["n_updates"]
         self.obs_mean, self.obs_std = np.asarray(progress["obs_mean"]), np.asarray(progress["obs_std"])

@@ -30,10 +30,17 @@ def welch_p(values, baseline, alternative: str = "greater") -> float | None:
 
 
 def load_results(results_dir: str | Path) -> list[dict]:
+    """Every run's record under ``results_dir``; hidden folders (a running sweep's ``.checkpoints``, the
+    temporary folders of atomic writes) are not read, so a sweep writing there is no reader's concern."""
     records = []
-    for path in sorted(Path(results_dir).rglob("*.json")):
+    root = Path(results_dir)
+    for path in sorted(root.rglob("*.json")):
+        if any(part.startswith(".") for part in path.relative_to(root).parts):
+            continue
         try:
             record = json.loads(path.read_text())
+        except FileNotFoundError:  # replaced by an atomic write while listed
+            continue
         except json.JSONDecodeError as err:
             raise ValueError(f"{path} is not a valid result file: {err}") from err
         if "spec" in record and "scores" in record:

@@ -180,6 +180,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     trained = time.perf_counter()
     if model_dir is not None:
         model.save(model_dir)
+    say("evaluate", 0, spec.eval_episodes)  # the clock keeps the time to here should evaluation be cut off
     result = evaluate(model, spec.env_id, spec.eval_episodes, seed=spec.episode_seed, ref_scores=data,
                       max_episode_steps=spec.max_episode_steps,
                       progress=lambda d, t: say("evaluate", d, t))
@@ -204,18 +205,24 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     return record
 
 
+def clock_path(checkpoint_dir: Path) -> Path:
+    """Where a run keeps its attempts' time: beside its checkpoint, which an atomic save replaces whole."""
+    return checkpoint_dir.with_name(checkpoint_dir.name + ".time.json")
+
+
 class _AttemptClock:
     """A run's wall time over every attempt at it: a run cut off and resumed from its checkpoint counts the time
     its earlier attempts spent too (kept beside the checkpoint, ``<run id>.time.json``, as the run reports
     progress), so its record says what the run cost, not what its last attempt did."""
 
     def __init__(self, checkpoint_dir: Path):
-        self.path = checkpoint_dir.with_name(checkpoint_dir.name + ".time.json")
+        self.path = clock_path(checkpoint_dir)
         self.start = time.perf_counter()
         self.earlier = {"train": 0.0, "other": 0.0, "attempts": 0}
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-            saved = json.loads(self.path.read_text())
-            self.earlier = {key: type(self.earlier[key])(saved[key]) for key in self.earlier}
+        if checkpoint_dir.exists():  # without its checkpoint (deleted to start afresh) a run starts from nothing
+            with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+                saved = json.loads(self.path.read_text())
+                self.earlier = {key: type(self.earlier[key])(saved[key]) for key in self.earlier}
         self.train_seconds = 0.0
 
     def save(self, phase: str) -> None:
@@ -223,14 +230,15 @@ class _AttemptClock:
         now = time.perf_counter() - self.start
         if phase == "train":
             self.train_seconds = now
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        write_json(self.path, {"train": self.earlier["train"] + self.train_seconds,
-                               "other": self.earlier["other"] + now - self.train_seconds,
-                               "attempts": self.earlier["attempts"] + 1})
+        with contextlib.suppress(OSError):  # a clock that cannot be kept must not stop the run
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            write_json(self.path, {"train": self.earlier["train"] + self.train_seconds,
+                                   "other": self.earlier["other"] + now - self.train_seconds,
+                                   "attempts": self.earlier["attempts"] + 1})
 
     def wall_times(self, train: float, evaluate: float) -> dict[str, float | int]:
-        """This attempt's train and evaluation seconds plus the earlier attempts' (their time not spent training,
-        an evaluation cut off say, counts in the total alone)."""
+        """Train and total seconds over every attempt; evaluate is this attempt's (an earlier attempt's time not
+        spent training, an evaluation cut off say, counts in the total alone)."""
         earlier = self.earlier
         return {"train": earlier["train"] + train, "evaluate": evaluate,
                 "total": earlier["train"] + earlier["other"] + train + evaluate, "attempts": earlier["attempts"] + 1}
@@ -242,6 +250,9 @@ def prune_checkpoint_dirs(results_dir: str | Path) -> None:
     root = Path(results_dir) / ".checkpoints"
     if not root.is_dir():
         return
+    for clock in root.rglob("*.time.json"):  # a run killed between its result and removing its clock left it
+        if not clock.with_name(clock.name.removesuffix(".time.json")).exists():
+            clock.unlink(missing_ok=True)
     for folder in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
         with contextlib.suppress(OSError):  # not empty: a cut-off run's checkpoint, kept to resume
             folder.rmdir()

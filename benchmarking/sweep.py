@@ -11,6 +11,7 @@ import argparse
 import multiprocessing as mp
 import os
 import queue as queue_module
+import sys
 import threading
 import time
 import traceback
@@ -23,7 +24,7 @@ from pathlib import Path
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from benchmarking.methods import check_method
-from benchmarking.report import load_results
+from benchmarking.report import load_results, render_results
 from benchmarking.runs import RunSpec, finished, git_commit, prune_checkpoint_dirs, run_one
 
 BACKENDS = ("local", "ray")
@@ -55,10 +56,10 @@ class _QueueReporter:
 
 
 def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads: int, commit: str | None,
-                model_dir: str | None = None, start_by: float | None = None):
+                model_dir: str | None = None, finish_by: float | None = None):
     """``(run id, None)`` when the run finished, its traceback when it failed, DEFERRED when it was not started
-    because a worker reached it after ``start_by`` (epoch seconds)."""
-    if start_by is not None and time.time() > start_by:
+    because it would end after ``finish_by`` (epoch seconds), judged when a worker reaches it."""
+    if finish_by is not None and time.time() + (expected_seconds(spec, load_results(results_dir)) or 0) > finish_by:
         return spec.run_id, DEFERRED
     try:
         run_one(spec, results_dir, datasets_root, _QueueReporter(q), torch_threads, commit, model_dir)
@@ -95,17 +96,17 @@ def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: 
             runner = _run_on_ray if backend == "ray" else _run_locally
             # The commit is taken now: the checkout may move on while the sweep runs.
             commit, model_dirs = git_commit(), model_dirs or {}
-            records = load_results(results_dir) if finish_by is not None else []
             jobs = [dict(spec=spec, results_dir=results_dir, datasets_root=datasets_root, torch_threads=torch_threads,
                          commit=commit, model_dir=str(model_dirs[spec.run_id]) if spec.run_id in model_dirs else None,
-                         start_by=_start_by(finish_by, expected_seconds(spec, records))) for spec in todo]
+                         finish_by=finish_by) for spec in todo]
             runner(jobs, workers, torch_threads, ray_address, display, outcome)
     prune_checkpoint_dirs(results_dir)
     return outcome
 
 
 def finish_time(text: str) -> float:
-    """``HH:MM`` (local time, today or, once past, tomorrow) or an ISO date and time, as epoch seconds."""
+    """``HH:MM`` (the machine's local time: today or, once past, tomorrow; at most 12 hours ahead, as a session's
+    end is) or an ISO date and time, as epoch seconds."""
     try:
         clock = datetime.strptime(text, "%H:%M").time()
     except ValueError:
@@ -115,21 +116,46 @@ def finish_time(text: str) -> float:
             raise argparse.ArgumentTypeError(f"expected HH:MM or an ISO date and time; got {text!r}") from None
     now = datetime.now()
     moment = datetime.combine(now.date(), clock)
-    return (moment if moment > now else moment + timedelta(days=1)).timestamp()
+    moment = moment if moment > now else moment + timedelta(days=1)
+    if moment - now > timedelta(hours=12):
+        raise argparse.ArgumentTypeError(
+            f"{text} is {(moment - now).total_seconds() / 3600:.1f} hours ahead (the machine's time is "
+            f"{now:%H:%M}); give a time within 12 hours, or an ISO date and time such as {moment:%Y-%m-%dT%H:%M}")
+    return moment.timestamp()
+
+
+def add_finish_by(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--finish-by", type=finish_time, default=None, metavar="TIME",
+                        help="start no run that would end after TIME (HH:MM, the machine's local time within 12 "
+                             "hours, or an ISO date and time), judged by the longest wall time of the finished "
+                             "runs of its method and steps: for a machine that goes away at a known time, taking "
+                             "a cut-off run's checkpoint with it")
+
+
+def sweep_and_report(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root=None, *,
+                     save_agents: str | Path | None = None, **sweep_options) -> int:
+    """What the sweep scripts do: say the finish time, run ``specs``, print what came of them, then the table.
+    Returns the scripts' exit code: 1 when a run failed."""
+    finish_by = sweep_options.get("finish_by")
+    if finish_by is not None:
+        moment = datetime.fromtimestamp(finish_by).astimezone()
+        print(f"starting no run that would end after {moment:%Y-%m-%d %H:%M %Z}", flush=True)
+    start = time.perf_counter()
+    model_dirs = {s.run_id: Path(save_agents) / s.run_id for s in specs} if save_agents else None
+    outcome = run_sweep(specs, results_dir, datasets_root, model_dirs=model_dirs, **sweep_options)
+    print(f"{outcome.summary()}, in {time.perf_counter() - start:.0f} s")
+    if outcome.failed:
+        print("failed: " + ", ".join(outcome.failed), file=sys.stderr)
+    print(render_results(results_dir))
+    return 1 if outcome.failed else 0
 
 
 def expected_seconds(spec: RunSpec, records: list[dict]) -> float | None:
-    """The longest total wall time among finished runs of ``spec``'s method and steps: those on the same kind
-    and mask where there are any (episode lengths, and so evaluation, differ by dataset), else any; None
-    without one."""
-    alike = [r for r in records if r["spec"]["method"] == spec.method and r["spec"]["steps"] == spec.steps
-             and "wall_time_s" in r]
-    same = [r for r in alike if (r["spec"]["kind"], r["spec"]["mask"]) == (spec.kind, spec.mask)]
-    return max((r["wall_time_s"]["total"] for r in same or alike), default=None)
-
-
-def _start_by(finish_by: float | None, expected: float | None) -> float | None:
-    return None if finish_by is None or expected is None else finish_by - expected
+    """The longest total wall time among finished runs of ``spec``'s method and steps, on any task and dataset
+    (conservative: evaluation differs by dataset, and records written before a run's attempts were summed hold
+    only a resumed run's last one); None without one."""
+    return max((r["wall_time_s"]["total"] for r in records if "wall_time_s" in r
+                and r["spec"]["method"] == spec.method and r["spec"]["steps"] == spec.steps), default=None)
 
 
 def collect_missing(specs: Sequence[RunSpec], root) -> None:

@@ -219,14 +219,16 @@ class FutureDD:
             torch._foreach_lerp_(ema, online, 1 - cfg.ema_decay)
 
     # ---------------------------------------------------------------- inference
-    def _warn_if_stateless(self, state: AgentState | None) -> None:
-        """Warn once when a second call in a row comes without a state: each such call starts a new episode, with
-        no history and no future latent from it (SB3's ``evaluate_policy`` passes the state back, as it should)."""
-        self._stateless_calls = self._stateless_calls + 1 if state is None else 0
+    def _warn_if_stateless(self, state: AgentState | None, episode_start) -> None:
+        """Warn once when a second call in a row comes with neither a state nor ``episode_start``: each such call
+        starts a new episode, with no history and no future latent from it (SB3's ``evaluate_policy`` passes the
+        state back, as it should; a caller that means a fresh episode says so with ``episode_start``)."""
+        self._stateless_calls = self._stateless_calls + 1 if state is None and episode_start is None else 0
         if self._stateless_calls == 2 and self.config.history > 1:
             warnings.warn("FutureDD.predict was called twice in a row without state: each such call plans as an "
                           "episode's first step, with no history. Pass the state that predict returns "
-                          "(`action, state = agent.predict(obs, state=state, episode_start=done)`)",
+                          "(`action, state = agent.predict(obs, state=state, episode_start=done)`), or "
+                          "episode_start=[True, ...] where a fresh episode is meant",
                           UserWarning, stacklevel=3)
 
     def predict(self, observation: np.ndarray, state: AgentState | None = None,
@@ -243,7 +245,7 @@ class FutureDD:
         obs, single = self._check_observation(observation)
         n, cfg = obs.shape[0], self.config
         history, lengths, seeds, calls, plans = (a.copy() for a in self._check_state(state, n))
-        self._warn_if_stateless(state)
+        self._warn_if_stateless(state, episode_start)
         starts = np.ones(n, dtype=bool) if state is None else np.zeros(n, dtype=bool)
         if episode_start is not None:
             flags = np.asarray(episode_start, dtype=bool).reshape(-1)

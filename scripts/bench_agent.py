@@ -96,12 +96,13 @@ def bench_encoder(agent: FutureDD, episodes, repeats: int, batch_size: int) -> d
 def bench_planning(agent: FutureDD, repeats: int, obs_dim: int = 9) -> list[dict]:
     rows = []
     cfg = agent.config
-    agent.predict(np.zeros((10, obs_dim)), sampler="ddim", sampling_steps=2)  # warm-up
+    agent.predict(np.zeros((10, obs_dim)), episode_start=np.ones(10, bool), sampler="ddim", sampling_steps=2)  # warm-up
     for sampler, steps in SAMPLERS:
         steps = steps or cfg.diffusion_steps
         for n_envs in (1, 10):
             obs = np.random.default_rng(0).normal(size=(n_envs, obs_dim))
-            _, state = agent.predict(obs, sampler=sampler, sampling_steps=steps)  # the episode's first, full plan
+            _, state = agent.predict(obs, episode_start=np.ones(n_envs, bool), sampler=sampler,
+                                     sampling_steps=steps)  # the episode's first, full plan
             seconds = _timed(lambda o=obs, s=sampler, k=steps, st=state: agent.predict(
                 o, state=st, sampler=s, sampling_steps=k), repeats)
             rows.append({"sampler": sampler, "denoising_steps": steps, "n_envs": n_envs,

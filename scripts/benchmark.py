@@ -17,13 +17,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
-from pathlib import Path
 
 from benchmarking.methods import METHODS
 from benchmarking.report import render_results
 from benchmarking.runs import ONLINE, RunSpec
-from benchmarking.sweep import BACKENDS, collect_missing, finish_time, run_sweep
+from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
 from offline_data.checkpoints import dataset_version
 from offline_data.collect import KINDS
 from pomdp_envs.cli import HelpFormatter
@@ -53,10 +51,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--save-agents", default=None,
                         help="keep every run's trained agent under this folder, as <folder>/<run id>; "
                              "scripts/export_pretrained.py ships the best ones")
-    parser.add_argument("--finish-by", type=finish_time, default=None, metavar="TIME",
-                        help="start no run that would end after TIME (HH:MM, the next one to come, or an ISO "
-                             "date and time), judged by the longest wall time of the finished runs like it: for a "
-                             "machine that goes away at a known time, taking a cut-off run's checkpoint with it")
+    add_finish_by(parser)
     parser.add_argument("--report-only", action="store_true", help="only render the table and plot")
     parser.add_argument("--no-progress", action="store_true")
     return parser.parse_args(argv)
@@ -82,21 +77,15 @@ def specs_from(args: argparse.Namespace) -> list[RunSpec]:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    out = Path(args.out)
-    if not args.report_only:
-        specs = specs_from(args)
-        if args.collect_missing:
-            collect_missing(specs, args.root)
-        start = time.perf_counter()
-        model_dirs = {s.run_id: Path(args.save_agents) / s.run_id for s in specs} if args.save_agents else None
-        outcome = run_sweep(specs, out, args.root, backend=args.backend, workers=args.workers,
-                            torch_threads=args.threads, ray_address=args.ray_address, progress=not args.no_progress,
-                            model_dirs=model_dirs, finish_by=args.finish_by)
-        print(f"{outcome.summary()}, in {time.perf_counter() - start:.0f} s")
-        if outcome.failed:
-            print("failed: " + ", ".join(outcome.failed), file=sys.stderr)
-    print(render_results(out))
-    return 1 if not args.report_only and outcome.failed else 0
+    if args.report_only:
+        print(render_results(args.out))
+        return 0
+    specs = specs_from(args)
+    if args.collect_missing:
+        collect_missing(specs, args.root)
+    return sweep_and_report(specs, args.out, args.root, save_agents=args.save_agents, backend=args.backend,
+                            workers=args.workers, torch_threads=args.threads, ray_address=args.ray_address,
+                            progress=not args.no_progress, finish_by=args.finish_by)
 
 
 if __name__ == "__main__":

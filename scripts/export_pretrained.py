@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -42,29 +41,31 @@ def best_runs(records: list[dict], kinds, methods) -> dict[str, tuple[dict, list
 
 
 def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_missing: bool = False) -> list[dict]:
-    """Export each cell's best seed into ``out``; an export already there of the same run is kept when its agent
-    is no longer saved (``agents`` is a scratch folder a session may lose; ``out`` is committed), so a sweep that
-    spans sessions can export as its runs land. A cell whose best run is neither saved nor exported is an error,
-    or with ``allow_missing`` is left out and named in the printed list and README.md."""
+    """Export each cell's best seed into ``out``. An export already there of the same run (id, commit and score)
+    is kept when its agent is no longer saved (``agents`` is a scratch folder a session may lose; ``out`` is
+    committed), so a sweep that spans sessions can export as its runs land. A cell whose best run is neither saved
+    nor exported is an error, or with ``allow_missing`` keeps its earlier export, marked ``superseded_by`` the
+    best run, and is named in README.md; nothing is written before the error."""
     from futuredd_agent import FutureDD
 
     shipped = {item["name"]: item for item in read_index(out)}
     cells = best_runs(records, kinds, methods)
     saved = {name for name, (record, _) in cells.items() if (agents / record["run_id"]).is_dir()}
     kept = {name for name, (record, _) in cells.items()
-            if shipped.get(name, {}).get("run_id") == record["run_id"] and (out / name / "agent.json").exists()}
-    missing = [{"name": name, "run_id": record["run_id"], "mean_normalized": record["scores"]["mean_normalized"]}
-               for name, (record, _) in cells.items() if name not in saved | kept]
-    if missing and not allow_missing:  # checked before anything is written
+            if name in shipped and same_run(shipped[name], record) and (out / name / "agent.json").exists()}
+    missing = {name: record for name, (record, _) in cells.items() if name not in saved | kept}
+    if missing and not allow_missing:
         raise FileNotFoundError(f"no saved agent under {agents} and no export in {out} for the best runs "
-                                + ", ".join(m["run_id"] for m in missing)
+                                + ", ".join(r["run_id"] for r in missing.values())
                                 + f": rerun them with --save-agents {agents} (or pass --allow-missing)")
     index = [item for name, item in shipped.items() if name not in cells]  # other cells' exports stay
     for name, (record, scores) in cells.items():
         if name in saved:
             FutureDD.load(agents / record["run_id"]).save(out / name, inference_only=True)
-        elif name not in kept:
-            shutil.rmtree(out / name, ignore_errors=True)  # an earlier best's export is not this cell's best
+        if name in missing:
+            if name in shipped and (out / name / "agent.json").exists():  # the best we have, said to be so
+                best = {"run_id": record["run_id"], "mean_normalized": record["scores"]["mean_normalized"]}
+                index.append({**shipped[name], "superseded_by": best})
             continue
         index.append({"name": name, "run_id": record["run_id"], "seed": record["spec"]["seed"],
                       "gradient_steps": record["spec"]["steps"], "env_id": f"pomdp_envs/{record['spec']['task']}-"
@@ -79,15 +80,24 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
              "|---|---|---|---|---|---|---|"]
     for item in index:
         s = item["seed_scores"]
-        lines.append(f"| {item['name']} | {item['env_id']} | {item['gradient_steps']} | {item['seed']} | "
+        note = (f" (not the best seed: {item['superseded_by']['run_id']} scored "
+                f"{item['superseded_by']['mean_normalized']:.1f}, its agent was not kept)" if "superseded_by" in item
+                else "")
+        lines.append(f"| {item['name']} | {item['env_id']} | {item['gradient_steps']} | {item['seed']}{note} | "
                      f"{item['mean_normalized']:.1f} | {np.mean(s):.1f} ± {np.std(s, ddof=1) if len(s) > 1 else 0:.1f}"
                      f" (n={len(s)}) | {item['git_commit']} |")
     if missing:
-        lines += ["", "Not shipped yet: the best seed's agent was not kept (rerun it with `scripts/benchmark.py "
+        lines += ["", "The best seed's agent was not kept for these runs (rerun them with `scripts/benchmark.py "
                   "--save-agents`, then export again): " + ", ".join(
-                      f"{m['run_id']} ({m['mean_normalized']:.1f})" for m in missing) + "."]
+                      f"{r['run_id']} ({r['scores']['mean_normalized']:.1f})" for r in missing.values()) + "."]
     (out / "README.md").write_text("\n".join(lines) + "\n")
     return index
+
+
+def same_run(item: dict, record: dict) -> bool:
+    """Whether an export's index item came from ``record``: a run trained again under its id is another run."""
+    return (item.get("run_id"), item.get("git_commit"), item.get("mean_normalized")) == (
+        record["run_id"], record.get("git_commit"), record["scores"]["mean_normalized"])
 
 
 def read_index(out: Path) -> list[dict]:

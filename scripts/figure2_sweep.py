@@ -1,13 +1,10 @@
-"""Issue 12's Figure-2 sweep (``benchmarking.figure2``): Hopper, HalfCheetah and Walker2d x medium-replay,
-medium and medium-expert under D2, in one seed-major sweep.
+"""Issue 12's Figure-2 sweep, the grid of ``benchmarking.figure2`` (its methods, budgets and seeds), in one
+seed-major sweep.
 
     nohup python scripts/figure2_sweep.py --save-agents runs/figure2/agents > figure2.log 2>&1 &
     python scripts/figure2_sweep.py --finish-by 17:40 ...   # start no run that would end after 17:40
 
-Per seed and task: FutureDD, DD and FutureDD w/oR at 10k gradient steps (DDPM, all K steps: no faster sampler
-cost <= 2 points for both methods in the sampler study), TD3+BC and BC at their own 100k, and for seeds 0-2 DD on
-the full state (mask F), the reference the POMDP gap is measured against; then online SAC on the masked env,
-100k env steps. Rerun the same line to resume: finished runs are skipped and a cut-off run resumes from its
+Rerun the same line to resume: finished runs are skipped and a cut-off run resumes from its
 checkpoint. Absent datasets are collected first; the table and plots are rendered at the end.
 """
 
@@ -15,12 +12,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
-from pathlib import Path
 
 from benchmarking.figure2 import SEEDS, TASKS, figure2_specs
-from benchmarking.report import render_results
-from benchmarking.sweep import collect_missing, finish_time, run_sweep
+from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
 from pomdp_envs.cli import HelpFormatter
 
 
@@ -34,8 +28,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--finish-by", type=finish_time, default=None, metavar="TIME",
-                        help="start no run that would end after TIME (as benchmark.py's --finish-by)")
+    parser.add_argument("--backend", default="local", choices=BACKENDS)
+    parser.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
+    add_finish_by(parser)
     parser.add_argument("--no-progress", action="store_true")
     return parser.parse_args(argv)
 
@@ -44,15 +39,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     specs = figure2_specs(args.tasks, args.seeds)
     collect_missing(specs, args.root)
-    start = time.perf_counter()
-    outcome = run_sweep(specs, args.out, args.root, workers=args.workers, torch_threads=args.threads,
-                        progress=not args.no_progress, finish_by=args.finish_by,
-                        model_dirs={s.run_id: Path(args.save_agents) / s.run_id for s in specs})
-    print(f"{outcome.summary()}, in {time.perf_counter() - start:.0f} s")
-    if outcome.failed:
-        print("failed: " + ", ".join(outcome.failed), file=sys.stderr)
-    print(render_results(args.out))
-    return 1 if outcome.failed else 0
+    return sweep_and_report(specs, args.out, args.root, save_agents=args.save_agents, backend=args.backend,
+                            workers=args.workers, torch_threads=args.threads, ray_address=args.ray_address,
+                            progress=not args.no_progress, finish_by=args.finish_by)
 
 
 if __name__ == "__main__":

@@ -53,7 +53,7 @@ def time_predict(agent: FutureDD, samplers, repeats: int = 3) -> list[dict]:
     for sampler, steps in samplers:
         for n_envs in (1, 10):
             obs = np.random.default_rng(0).normal(size=(n_envs, agent.observation_space.shape[0]))
-            _, state = agent.predict(obs, sampler=sampler, sampling_steps=steps)
+            _, state = agent.predict(obs, episode_start=np.ones(n_envs, bool), sampler=sampler, sampling_steps=steps)
             _sync(agent.device)
             start = time.perf_counter()
             for _ in range(repeats):
@@ -102,7 +102,9 @@ def main(argv=None) -> dict:
             agent.save(tmp / variant)
             loaded = FutureDD.load(tmp / variant, device=str(device))
             obs = np.zeros((2, 9))
-            same = bool(np.array_equal(agent.predict(obs)[0], loaded.predict(obs)[0]))
+            fresh = np.ones(len(obs), bool)
+            same = bool(np.array_equal(agent.predict(obs, episode_start=fresh)[0],
+                                       loaded.predict(obs, episode_start=fresh)[0]))
             figures.update(reloaded_plans_the_same=same, planning=time_predict(loaded, samplers))
             if device.type == "cuda":
                 figures["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30

@@ -51,7 +51,7 @@ def test_same_seed_same_weights_and_different_seed_differs(episodes):
     assert any(not torch.equal(a[k], c[k]) for k in a)
 
 
-def test_a_loop_that_drops_the_state_is_warned_once_and_one_that_passes_it_is_not(episodes):
+def test_a_loop_that_drops_the_state_is_warned_once_and_one_that_passes_it_or_starts_episodes_is_not(episodes):
     agent = tiny_agent().learn(episodes, total_steps=2, progress_bar=False)
     obs = gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=0)[0]
     with warnings.catch_warnings(record=True) as caught:
@@ -60,6 +60,8 @@ def test_a_loop_that_drops_the_state_is_warned_once_and_one_that_passes_it_is_no
         for _ in range(3):
             _, state = agent.predict(obs, state=state)
         agent.predict(obs)  # one stateless call, as at the start of each evaluate_policy
+        for _ in range(2):  # fresh episodes on purpose
+            agent.predict(obs, episode_start=[True])
         assert not caught
         for _ in range(3):
             agent.predict(obs)

@@ -61,32 +61,43 @@ def test_a_result_of_another_configuration_is_a_clear_error(tiny_hopper, tmp_pat
 
 
 def test_a_run_that_would_end_after_the_finish_time_is_not_started(tiny_hopper, tmp_path):
-    """Its expected time is the longest finished run like it; a run with none like it starts."""
+    """Its expected time is the longest finished run of its method and steps, on any dataset; a run with none
+    like it starts before the finish time and not after it."""
     _, _, root = tiny_hopper
-    slow, other, unknown = (RunSpec(m, "Hopper", "medium", "D2", seed, steps=3, eval_episodes=1, max_episode_steps=5)
-                            for m, seed in (("bc", 0), ("bc", 1), ("td3bc", 0)))
+    slow, other, unknown = (RunSpec(m, "Hopper", kind, "D2", seed, steps=3, eval_episodes=1, max_episode_steps=5)
+                            for m, kind, seed in (("bc", "medium", 0), ("bc", "medium", 1), ("td3bc", "medium", 0)))
     slow.result_path(tmp_path).parent.mkdir(parents=True)
     slow.result_path(tmp_path).write_text(json.dumps({"spec": slow.__dict__, "scores": {"mean_normalized": 1.0},
                                                       "wall_time_s": {"total": 3600.0}}))
-    assert sweep.expected_seconds(other, load_results(tmp_path)) == 3600.0
+    elsewhere = RunSpec("bc", "Walker2d", "expert", "F", 0, steps=3)
+    assert sweep.expected_seconds(elsewhere, load_results(tmp_path)) == 3600.0
+    assert sweep.expected_seconds(dataclasses.replace(other, steps=4), load_results(tmp_path)) is None
     assert sweep.expected_seconds(unknown, load_results(tmp_path)) is None
     outcome = run_sweep([slow, other, unknown], tmp_path, root, workers=1, progress=False,
                         finish_by=time.time() + 600)
     assert outcome.skipped == [slow.run_id] and outcome.deferred == [other.run_id]
     assert outcome.completed == [unknown.run_id] and not other.result_path(tmp_path).exists()
     assert not other.checkpoint_path(tmp_path).exists()
+    # td3bc now has a finished run to be priced by; the time-less bc run of another seed has none and the finish
+    # time has passed: nothing starts.
+    late = [other, RunSpec("bc", "Hopper", "medium", "D2", 2, steps=4, eval_episodes=1, max_episode_steps=5)]
+    assert run_sweep(late, tmp_path, root, workers=1, progress=False, finish_by=time.time() - 1).deferred == [
+        s.run_id for s in late]
     later = run_sweep([other], tmp_path, root, workers=1, progress=False, finish_by=time.time() + 7200)
     assert later.completed == [other.run_id]
 
 
-def test_finish_time_reads_a_clock_time_as_the_next_one_and_an_iso_time_as_given():
+def test_finish_time_reads_a_clock_time_within_12_hours_and_an_iso_time_as_given():
     import argparse
     from datetime import datetime, timedelta
 
     soon = datetime.now() + timedelta(minutes=2)
     assert 0 < sweep.finish_time(soon.strftime("%H:%M")) - time.time() <= 180
-    past = datetime.now() - timedelta(minutes=2)
-    assert 23 * 3600 < sweep.finish_time(past.strftime("%H:%M")) - time.time() <= 24 * 3600
+    in_11_hours = datetime.now() + timedelta(hours=11)
+    assert 10.9 * 3600 < sweep.finish_time(in_11_hours.strftime("%H:%M")) - time.time() <= 11 * 3600 + 60
+    past = datetime.now() - timedelta(minutes=2)  # tomorrow's is a day ahead: a mistake, said so
+    with pytest.raises(argparse.ArgumentTypeError, match="hours ahead"):
+        sweep.finish_time(past.strftime("%H:%M"))
     assert sweep.finish_time("2030-01-02T03:04:05") == datetime(2030, 1, 2, 3, 4, 5).timestamp()
     with pytest.raises(argparse.ArgumentTypeError, match="HH:MM"):
         sweep.finish_time("5pm")

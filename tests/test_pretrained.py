@@ -51,14 +51,23 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
     assert export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"]) == index
     assert (shipped / "weights.safetensors").read_bytes() == weights
 
-    # A better seed lands without its agent: an error that writes nothing, or with allow_missing the stale export
-    # (no longer the best) goes and the cell is named as not shipped.
+    # A better seed lands without its agent: an error that writes nothing, or with allow_missing the earlier
+    # export stays, marked as superseded by the best run, which README.md names.
     better = {**records[best], "run_id": records[best]["run_id"].replace(f"seed{best}", "seed7"),
               "spec": {**records[best]["spec"], "seed": 7},
               "scores": {**records[best]["scores"], "mean_normalized": records[best]["scores"]["mean_normalized"] + 1}}
     with pytest.raises(FileNotFoundError, match="seed7"):
         export_pretrained.export([*records.values(), better], agents, out, ["medium"], ["dd"])
+    assert json.loads((out / "index.json").read_text()) == index
+    marked = export_pretrained.export([*records.values(), better], agents, out, ["medium"], ["dd"],
+                                      allow_missing=True)
+    assert marked == [{**index[0], "superseded_by": {"run_id": better["run_id"],
+                                                     "mean_normalized": better["scores"]["mean_normalized"]}}]
     assert (shipped / "weights.safetensors").read_bytes() == weights
-    assert export_pretrained.export([*records.values(), better], agents, out, ["medium"], ["dd"],
-                                    allow_missing=True) == []
-    assert not shipped.exists() and "seed7" in (out / "README.md").read_text()
+    assert "not the best seed" in (out / "README.md").read_text() and "seed7" in (out / "README.md").read_text()
+
+    # The same run id trained again (another commit) is another run: the export of the first is not taken for it.
+    again = {**records[best], "git_commit": "another"}
+    with pytest.raises(FileNotFoundError, match=f"seed{best}"):
+        export_pretrained.export([r if r is not records[best] else again for r in records.values()], agents, out,
+                                 ["medium"], ["dd"])

@@ -62,7 +62,9 @@ def test_trace_gives_each_steps_action_the_planned_and_the_real_next_observation
     for step, row in enumerate(rows):
         action, state = agent.predict(obs[None], state=state, episode_start=np.array([step == 0]))
         assert np.allclose(row["action"], action[0])
-        planned = agent.obs_normalizer.unnormalize(state.plans[0, state.lengths[0], : obs.shape[0]])
+        rows_of_plan = agent.obs_normalizer.unnormalize(state.plans[0, :, : obs.shape[0]])
+        assert np.allclose(rows_of_plan[state.lengths[0] - 1], obs, atol=1e-4)  # the current step, in-painted
+        planned = rows_of_plan[state.lengths[0]]  # so the next row is the plan's next observation
         obs, *_ = env.step(action[0])
         assert np.allclose(row["next"], obs) and np.allclose(row["planned_next"], planned)
         assert row["gap"] == pytest.approx(np.max(np.abs(planned - obs)), rel=1e-5)
