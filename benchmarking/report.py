@@ -120,6 +120,11 @@ def markdown_table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+#: The smallest POMDP gap (normalized points) whose shares the gap table shows: below it the mask costs the
+#: reference nothing measurable, and a share of a near-zero gap is noise in the hundreds of percent.
+MIN_GAP = 1.0
+
+
 def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", reference: str = "dd") -> str:
     """The POMDP gap per dataset: ``reference`` on the full state minus ``reference`` under the ``partial`` mask,
     and the share of it each method closes under the mask, (method - reference) / gap."""
@@ -142,7 +147,7 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
         shares = []
         for m in others:
             scores = cells.get((rows[partial], m))
-            shares.append("–" if not scores or gap == 0 else
+            shares.append("–" if not scores or gap < MIN_GAP else
                           f"{100 * (np.mean(scores) - np.mean(partial_scores)) / gap:.0f}%")
         lines.append(f"| {dataset} | {format_cell(full_scores)} | {format_cell(partial_scores)} | {gap:.1f} | "
                      + " | ".join(shares) + " |")
@@ -150,7 +155,8 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
         raise ValueError(f"no dataset has {METHODS[reference].label} results under both {full} and {partial}")
     lines += ["", f"Gap: the mean normalized score of {METHODS[reference].label} on the full state ({full}) minus "
               f"under {partial}. Share closed: (method − {METHODS[reference].label}) / gap, both under {partial}; "
-              "negative where the method scores below it."]
+              f"negative where the method scores below it; – where the gap is under {MIN_GAP:g} point, as there is "
+              "nothing to close."]
     return "\n".join(lines)
 
 

@@ -43,5 +43,9 @@ def test_the_pomdp_gap_and_the_share_each_method_closes():
     assert lines[0] == "| dataset | DD on F | DD on D2 | gap | share closed: FutureDD | share closed: BC |"
     assert lines[2] == "| hopper-medium | 60.0 ± 14.1 | 20.0 ± 14.1 | 40.0 | 38% | -38% |"
     assert len([line for line in lines if line.startswith("| hopper")]) == 1
+    # DD on D2 at DD on F's level: no gap, so no shares (a share of -0.5 points would read -2000%)
+    level = [r for r in records if r["spec"]["mask"] == "F"] + [
+        _record("dd", "medium", s, v) for s, v in enumerate([60.0, 60.5])] + records[4:]
+    assert pomdp_gap_table(level).splitlines()[2] == "| hopper-medium | 60.0 ± 14.1 | 60.2 ± 0.4 | -0.2 | – | – |"
     with pytest.raises(ValueError, match="under both F and D2"):
         pomdp_gap_table(records[2:])
