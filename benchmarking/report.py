@@ -128,12 +128,13 @@ MIN_GAP = 1.0
 def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", reference: str = "dd") -> str:
     """The POMDP gap per dataset: ``reference`` on the full state minus ``reference`` under the ``partial`` mask,
     and the share of it each method closes under the mask, (method - reference) / gap."""
-    _, methods, cells = score_cells(records)
+    rows, methods, cells = score_cells(records)
+    specs = {RunSpec(**record["spec"]).row: RunSpec(**record["spec"]) for record in records}
     by_dataset: dict[str, dict[str, str]] = {}
-    for record in records:
-        spec = RunSpec(**record["spec"])
+    for row in rows:  # in the score table's order
+        spec = specs[row]
         if spec.kind != ONLINE:
-            by_dataset.setdefault(spec.dataset, {})[spec.mask] = spec.row
+            by_dataset.setdefault(spec.dataset, {})[spec.mask] = row
     others = [m for m in methods if m != reference]
     lines = [f"| dataset | {METHODS[reference].label} on {full} | {METHODS[reference].label} on {partial} | gap | "
              + " | ".join(f"share closed: {METHODS[m].label}" for m in others) + " |",
