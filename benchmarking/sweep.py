@@ -75,9 +75,9 @@ def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: 
     """Run every spec without a result in ``results_dir``; finished runs are skipped.
 
     ``model_dirs``: run id -> where that run saves its trained model (runs not listed save none).
-    ``finish_by`` (epoch seconds): a run is not started when it would end after it, by the longest wall time of
-    the finished runs like it (``expected_seconds``); a run with none like it starts. For a machine that goes
-    away at a known time, where a run cut off would lose its checkpoint with the machine."""
+    ``finish_by`` (epoch seconds): a run is not started when it would end after it, by ``expected_seconds``
+    when a worker reaches it; a run with no finished run like it is not started after ``finish_by``. For a
+    machine that goes away at a known time, where a run cut off would lose its checkpoint with the machine."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
     if workers < 1 or torch_threads < 1:
@@ -150,12 +150,32 @@ def sweep_and_report(specs: Sequence[RunSpec], results_dir: str | Path, datasets
     return 1 if outcome.failed else 0
 
 
-def expected_seconds(spec: RunSpec, records: list[dict]) -> float | None:
-    """The longest total wall time among finished runs of ``spec``'s method and steps, on any task and dataset
-    (conservative: evaluation differs by dataset, and records written before a run's attempts were summed hold
-    only a resumed run's last one); None without one."""
-    return max((r["wall_time_s"]["total"] for r in records if "wall_time_s" in r
-                and r["spec"]["method"] == spec.method and r["spec"]["steps"] == spec.steps), default=None)
+#: ``expected_seconds`` prices a run by the runs of this machine's last RECENT_HOURS where it has some (a new
+#: session is a new machine, of another speed and load), times SAFETY.
+RECENT_HOURS = 12.0
+SAFETY = 1.25
+
+
+def expected_seconds(spec: RunSpec, records: list[dict], now: float | None = None) -> float | None:
+    """What a run of ``spec`` will take: the longest total wall time among finished runs of its method and steps,
+    on any task and dataset (evaluation differs by dataset). Runs that finished within RECENT_HOURS and counted
+    every attempt (``wall_time_s.attempts``; older records of resumed runs hold only their last) price it where
+    there are any, times SAFETY; else every such run, as they are; None without one."""
+    alike = [r for r in records if "wall_time_s" in r and r["spec"]["method"] == spec.method
+             and r["spec"]["steps"] == spec.steps]
+    since = (time.time() if now is None else now) - RECENT_HOURS * 3600
+    recent = [r["wall_time_s"]["total"] for r in alike if "attempts" in r["wall_time_s"]
+              and _finished_at(r) >= since]
+    if recent:
+        return SAFETY * max(recent)
+    return max((r["wall_time_s"]["total"] for r in alike), default=None)
+
+
+def _finished_at(record: dict) -> float:
+    try:
+        return datetime.fromisoformat(record["finished_at"]).timestamp()
+    except (KeyError, TypeError, ValueError):
+        return float("-inf")
 
 
 def collect_missing(specs: Sequence[RunSpec], root) -> None:

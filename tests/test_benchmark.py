@@ -87,6 +87,23 @@ def test_a_run_that_would_end_after_the_finish_time_is_not_started(tiny_hopper, 
     assert later.completed == [other.run_id]
 
 
+def test_a_run_is_priced_by_this_machines_recent_runs_that_counted_every_attempt():
+    from datetime import datetime, timedelta, timezone
+
+    def record(total, hours_ago, attempts=True, method="dd"):
+        spec = RunSpec(method, "Hopper", "medium", "D2", 0, steps=10)
+        when = datetime.now(timezone.utc) - timedelta(hours=hours_ago)
+        return {"spec": spec.__dict__, "finished_at": when.isoformat(timespec="seconds"),
+                "wall_time_s": {"total": total, **({"attempts": 1} if attempts else {})}}
+
+    spec = RunSpec("dd", "Walker2d", "expert", "D2", 3, steps=10)
+    old = [record(3000.0, 30), record(100.0, 1, attempts=False)]  # another machine; a resumed run's last attempt
+    assert sweep.expected_seconds(spec, old) == 3000.0  # nothing recent to go by: every run, as it is
+    recent = old + [record(1000.0, 2), record(800.0, 1), record(5000.0, 1, method="futuredd")]
+    assert sweep.expected_seconds(spec, recent) == pytest.approx(sweep.SAFETY * 1000.0)
+    assert sweep.expected_seconds(spec, []) is None
+
+
 def test_finish_time_reads_a_clock_time_within_12_hours_and_an_iso_time_as_given():
     import argparse
     from datetime import datetime, timedelta
