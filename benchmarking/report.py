@@ -175,7 +175,7 @@ def bar_chart(records: list[dict], path: str | Path, title: str = "") -> Path:
         means = [np.mean(cells[(r, m)]) if cells.get((r, m)) else np.nan for r in rows]
         stds = [np.std(cells[(r, m)], ddof=1) if len(cells.get((r, m), [])) > 1 else 0.0 for r in rows]
         ax.bar(x + (i - (len(methods) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=METHODS[m].label)
-    ax.set_xticks(x, rows)
+    ax.set_xticks(x, [row.replace(" (", "\n(") for row in rows])  # the mask under the dataset: long names fit
     ax.set_ylabel("normalized score")
     ax.axhline(0, color="black", linewidth=0.5)
     ax.legend(fontsize="small")
