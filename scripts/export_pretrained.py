@@ -26,13 +26,13 @@ from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter
 
 
-def best_runs(records: list[dict], kinds, methods) -> dict[str, tuple[dict, list[float]]]:
+def best_runs(records: list[dict], kinds, methods, masks=("D2",)) -> dict[str, tuple[dict, list[float]]]:
     """Export name -> (the best seed's record, every seed's score) of each (task, kind, mask, method) cell; ties go
     to the lower seed."""
     cells: dict[str, list[dict]] = {}
     for record in records:
         spec = record["spec"]
-        if spec["kind"] in kinds and spec["method"] in methods and not spec.get("config"):
+        if spec["kind"] in kinds and spec["method"] in methods and spec["mask"] in masks and not spec.get("config"):
             name = f"{RunSpec(**spec).dataset}-{spec['mask']}-{spec['method']}"
             cells.setdefault(name, []).append(record)
     return {name: (max(runs, key=lambda r: (r["scores"]["mean_normalized"], -r["spec"]["seed"])),
@@ -40,7 +40,8 @@ def best_runs(records: list[dict], kinds, methods) -> dict[str, tuple[dict, list
             for name, runs in sorted(cells.items())}
 
 
-def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_missing: bool = False) -> list[dict]:
+def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_missing: bool = False,
+           masks=("D2",)) -> list[dict]:
     """Export each cell's best seed into ``out``. An export already there of the same run (id, commit and score)
     is kept when its agent is no longer saved (``agents`` is a scratch folder a session may lose; ``out`` is
     committed), so a sweep that spans sessions can export as its runs land. A cell whose best run is neither saved
@@ -49,7 +50,7 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
     from futuredd_agent import FutureDD
 
     shipped = {item["name"]: item for item in read_index(out)}
-    cells = best_runs(records, kinds, methods)
+    cells = best_runs(records, kinds, methods, masks)
     saved = {name for name, (record, _) in cells.items() if (agents / record["run_id"]).is_dir()}
     kept = {name for name, (record, _) in cells.items()
             if name in shipped and same_run(shipped[name], record) and (out / name / "agent.json").exists()}
@@ -112,12 +113,13 @@ def main(argv=None) -> None:
     parser.add_argument("--agents", required=True, help="the benchmark's --save-agents folder")
     parser.add_argument("--kinds", nargs="+", default=["medium-expert"])
     parser.add_argument("--methods", nargs="+", default=["futuredd", "dd"], choices=list(DIFFUSION_METHODS))
+    parser.add_argument("--masks", nargs="+", default=["D2"], help="the masks whose cells are shipped")
     parser.add_argument("--out", default="pretrained")
     parser.add_argument("--allow-missing", action="store_true",
                         help="leave out (and name) cells whose best run's agent is neither saved nor exported")
     args = parser.parse_args(argv)
     index = export(load_results(args.results), Path(args.agents), Path(args.out), args.kinds, args.methods,
-                   args.allow_missing)
+                   args.allow_missing, args.masks)
     print(json.dumps(index, indent=2))
 
 

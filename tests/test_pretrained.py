@@ -71,3 +71,14 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
     with pytest.raises(FileNotFoundError, match=f"seed{best}"):
         export_pretrained.export([r if r is not records[best] else again for r in records.values()], agents, out,
                                  ["medium"], ["dd"])
+
+
+def test_only_the_chosen_masks_cells_are_shipped():
+    def record(mask):
+        return {"run_id": f"hopper-medium-expert-{mask}/dd/seed0", "scores": {"mean_normalized": 1.0},
+                "spec": {"method": "dd", "task": "Hopper", "kind": "medium-expert", "mask": mask, "seed": 0,
+                         "steps": 10}}
+
+    records = [record("D2"), record("F")]
+    assert list(export_pretrained.best_runs(records, ["medium-expert"], ["dd"])) == ["hopper-medium-expert-D2-dd"]
+    assert len(export_pretrained.best_runs(records, ["medium-expert"], ["dd"], masks=("D2", "F"))) == 2
