@@ -121,7 +121,7 @@ def test_start_padding_fills_the_history_with_the_first_row_at_an_episode_start(
 def test_plan_latent_decides_whether_a_deterministic_plan_in_paints_the_priors_mean(episodes, plan_latent):
     agent = tiny_agent(plan_latent=plan_latent).learn(episodes, total_steps=3, progress_bar=False)
     obs = gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=0)[0]
-    first, again = (agent.predict(obs)[1].history[0, 0, obs.shape[0]:] for _ in range(2))
+    first, again = (agent.predict(obs, episode_start=[True])[1].history[0, 0, obs.shape[0]:] for _ in range(2))
     np.testing.assert_array_equal(first, again)  # the episode's seeded stream: reproducible either way
     o = torch.as_tensor(agent.obs_normalizer.normalize(obs[None]))
     mean = agent.ema.latent(o, agent.target_return, lambda shape: torch.zeros(shape))[0].detach().numpy()
@@ -138,16 +138,17 @@ def test_per_call_overrides_reach_the_planner(trained, monkeypatch):
         return plan(history, lengths, target, weight, draw, sampler, steps, previous)
 
     monkeypatch.setattr(trained.ema, "plan", spy)
-    trained.predict(obs)
-    trained.predict(obs, target_return=0.3, guidance_weight=2.0, sampler="ddim", sampling_steps=2)
+    fresh = [True]  # each call plans a new episode's first step, on purpose
+    trained.predict(obs, episode_start=fresh)
+    trained.predict(obs, episode_start=fresh, target_return=0.3, guidance_weight=2.0, sampler="ddim", sampling_steps=2)
     monkeypatch.setattr(trained, "guidance_weight", 1.7)
-    trained.predict(obs)
+    trained.predict(obs, episode_start=fresh)
     cfg = trained.config
     default = trained.target_return
     assert calls == [(default, cfg.guidance_weight, "ddpm", cfg.diffusion_steps),
                      (0.3, 2.0, "ddim", 2), (default, 1.7, "ddpm", cfg.diffusion_steps)]
     with pytest.raises(ValueError, match="use sampler='ddim'"):
-        trained.predict(obs, sampling_steps=2)
+        trained.predict(obs, episode_start=fresh, sampling_steps=2)
 
 
 @pytest.mark.parametrize("override", [{"guidance_weight": 3.0}, {"target_return": -2.0},

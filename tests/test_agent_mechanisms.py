@@ -339,9 +339,9 @@ def test_warm_start_follows_the_previous_plan(trained):
 def test_bad_warm_steps_are_value_errors(trained, steps):
     obs = np.zeros(trained.observation_space.shape[0])
     with pytest.raises(ValueError, match="1 <= sampling_steps"):
-        trained.predict(obs, sampler="warm", sampling_steps=steps)
+        trained.predict(obs, episode_start=[True], sampler="warm", sampling_steps=steps)
     with pytest.raises(ValueError, match="sampler must be one of"):
-        trained.predict(obs, sampler="fast")
+        trained.predict(obs, episode_start=[True], sampler="fast")
 
 
 def test_warm_start_is_saved_with_the_agent(trained, tmp_path):
@@ -374,9 +374,11 @@ def test_an_envs_plans_do_not_depend_on_the_rest_of_the_batch(trained, sampler):
     dim, steps = trained.observation_space.shape[0], trained.config.sampling_steps_of(sampler)
     observations = np.random.default_rng(0).normal(size=(6, 3, dim))
     alone = batch = None
-    for obs in observations:  # past the history length, and warm from the second step on
-        _, alone = trained.predict(obs[:1], state=alone, deterministic=False, sampler=sampler, sampling_steps=steps)
-        _, batch = trained.predict(obs, state=batch, deterministic=False, sampler=sampler, sampling_steps=steps)
+    for t, obs in enumerate(observations):  # past the history length, and warm from the second step on
+        _, alone = trained.predict(obs[:1], state=alone, episode_start=[t == 0], deterministic=False,
+                                   sampler=sampler, sampling_steps=steps)
+        _, batch = trained.predict(obs, state=batch, episode_start=[t == 0] * len(obs), deterministic=False,
+                                   sampler=sampler, sampling_steps=steps)
         np.testing.assert_allclose(batch.plans[0], alone.plans[0], atol=1e-3)  # rounding, amplified by DDPM
         assert not np.allclose(batch.plans[0], batch.plans[1], atol=1e-2)  # each episode its own noise
 
@@ -412,12 +414,13 @@ def test_futuredd_scores_do_not_depend_on_the_number_of_envs(trained, sampler):
 
 def test_same_seed_same_actions_another_seed_other_actions(trained):
     obs = np.random.default_rng(1).normal(size=(2, trained.observation_space.shape[0]))
-    a, _ = trained.predict(obs)
-    b, _ = trained.predict(obs)
+    fresh = [True, True]
+    a, _ = trained.predict(obs, episode_start=fresh)
+    b, _ = trained.predict(obs, episode_start=fresh)
     np.testing.assert_array_equal(a, b)
     trained.set_random_seed(5)
     try:
-        c, _ = trained.predict(obs)
+        c, _ = trained.predict(obs, episode_start=fresh)
     finally:
         trained.set_random_seed(trained.seed)
     assert not np.allclose(a, c)
