@@ -215,6 +215,8 @@ class _AttemptClock:
     its earlier attempts spent too (kept beside the checkpoint, ``<run id>.time.json``, as the run reports
     progress), so its record says what the run cost, not what its last attempt did."""
 
+    SAVE_EVERY = 30.0
+
     def __init__(self, checkpoint_dir: Path):
         self.path = clock_path(checkpoint_dir)
         self.start = time.perf_counter()
@@ -224,12 +226,18 @@ class _AttemptClock:
                 saved = json.loads(self.path.read_text())
                 self.earlier = {key: type(self.earlier[key])(saved[key]) for key in self.earlier}
         self.train_seconds = 0.0
+        self.phase, self.saved_at = "", 0.0
 
     def save(self, phase: str) -> None:
-        """The time so far, this attempt's included (training time is what a phase "train" report has seen)."""
+        """The time so far, this attempt's included (training time is what a phase "train" report has seen),
+        written at most every SAVE_EVERY seconds of a phase and at each phase's first report: TD3+BC reports
+        about once a second, and each write is an atomic file replace."""
         now = time.perf_counter() - self.start
         if phase == "train":
             self.train_seconds = now
+        if phase == self.phase and now - self.saved_at < self.SAVE_EVERY:
+            return
+        self.phase, self.saved_at = phase, now
         with contextlib.suppress(OSError):  # a clock that cannot be kept must not stop the run
             self.path.parent.mkdir(parents=True, exist_ok=True)
             write_json(self.path, {"train": self.earlier["train"] + self.train_seconds,

@@ -41,6 +41,7 @@ class SweepOutcome:
         return (f"{len(self.completed)} runs done, {len(self.skipped)} skipped (already done), {len(self.failed)} "
                 f"failed, {len(self.deferred)} not started (would end after the finish time)")
 
+
 #: What ``_run_safely`` returns in place of a traceback for a run it did not start.
 DEFERRED = "deferred"
 
@@ -132,10 +133,17 @@ def add_finish_by(parser: argparse.ArgumentParser) -> None:
                              "a cut-off run's checkpoint with it")
 
 
-def sweep_and_report(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root=None, *,
-                     save_agents: str | Path | None = None, **sweep_options) -> int:
-    """What the sweep scripts do: say the finish time, run ``specs``, print what came of them, then the table.
-    Returns the scripts' exit code: 1 when a run failed."""
+def sweep_and_report(specs: Sequence[RunSpec], args: argparse.Namespace) -> int:
+    """What the sweep scripts do with their common options (out, root, save_agents, backend, workers, threads,
+    ray_address, no_progress, finish_by): say the finish time, run ``specs``, print what came of them, then the
+    table. Returns the scripts' exit code: 1 when a run failed."""
+    return _sweep_and_report(specs, args.out, args.root, save_agents=args.save_agents, backend=args.backend,
+                             workers=args.workers, torch_threads=args.threads, ray_address=args.ray_address,
+                             progress=not args.no_progress, finish_by=args.finish_by)
+
+
+def _sweep_and_report(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root=None, *,
+                      save_agents: str | Path | None = None, **sweep_options) -> int:
     finish_by = sweep_options.get("finish_by")
     if finish_by is not None:
         moment = datetime.fromtimestamp(finish_by).astimezone()

@@ -83,9 +83,7 @@ def main(argv=None) -> int:
     specs = specs_from(args)
     if args.collect_missing:
         collect_missing(specs, args.root)
-    return sweep_and_report(specs, args.out, args.root, save_agents=args.save_agents, backend=args.backend,
-                            workers=args.workers, torch_threads=args.threads, ray_address=args.ray_address,
-                            progress=not args.no_progress, finish_by=args.finish_by)
+    return sweep_and_report(specs, args)
 
 
 if __name__ == "__main__":

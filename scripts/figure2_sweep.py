@@ -39,9 +39,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     specs = figure2_specs(args.tasks, args.seeds)
     collect_missing(specs, args.root)
-    return sweep_and_report(specs, args.out, args.root, save_agents=args.save_agents, backend=args.backend,
-                            workers=args.workers, torch_threads=args.threads, ray_address=args.ray_address,
-                            progress=not args.no_progress, finish_by=args.finish_by)
+    return sweep_and_report(specs, args)
 
 
 if __name__ == "__main__":
