@@ -31,7 +31,15 @@ from futuredd_agent.checkpoint import (
     write_tensors,
 )
 from futuredd_agent.config import SAMPLERS, FutureDDConfig, make_config
-from futuredd_agent.data import Episodes, Normalizer, WindowSampler, episodes_from
+from futuredd_agent.data import (
+    OBS_NORMALIZERS,
+    CDFNormalizer,
+    Episodes,
+    Normalizer,
+    WindowSampler,
+    episodes_from,
+    normalizer_from_dict,
+)
 from futuredd_agent.model import FutureDDModel
 from offline_data.fingerprint import fingerprint
 from offline_data.safe_io import atomic_path, recover
@@ -72,7 +80,7 @@ class FutureDD:
         torch.manual_seed(seed)
         self.model = FutureDDModel(observation_space.shape[0], action_space.shape[0], self.config).to(self.device)
         self.ema = copy.deepcopy(self.model).requires_grad_(False).eval()
-        self.obs_normalizer: Normalizer | None = None
+        self.obs_normalizer: Normalizer | CDFNormalizer | None = None
         self.action_normalizer = self._action_normalizer(action_space)
         self.optimizer = _adam(self.model.parameters(), self.config.learning_rate)
         self._ema_pairs = (list(self.ema.parameters()), list(self.model.parameters()))
@@ -169,7 +177,8 @@ class FutureDD:
             if (recover(checkpoint_dir) / TRAINER_JSON).exists():
                 self._load_training_state(checkpoint_dir)
         if self.obs_normalizer is None:
-            self.obs_normalizer = Normalizer.fit(np.concatenate(episodes.observations))
+            self.obs_normalizer = OBS_NORMALIZERS[self.config.obs_normalization].fit(
+                np.concatenate(episodes.observations))
         sampler = WindowSampler(episodes, self.config, self.obs_normalizer, self.action_normalizer)
         if self.target_return is None:
             self.target_return = sampler.best_return
@@ -397,7 +406,10 @@ class FutureDD:
         load_state_strict(agent.model, tensors, "ema." if meta.get("inference_only") else "model.", path / WEIGHTS)
         load_state_strict(agent.ema, tensors, "ema.", path / WEIGHTS)
         if meta["obs_normalizer"] is not None:
-            agent.obs_normalizer = Normalizer.from_dict(meta["obs_normalizer"])
+            try:
+                agent.obs_normalizer = normalizer_from_dict(meta["obs_normalizer"], config.obs_normalization)
+            except (KeyError, TypeError, ValueError) as err:
+                raise ValueError(f"{path / AGENT_JSON} has a corrupt observation normalizer: {err}") from err
         agent.num_timesteps = int(meta["num_timesteps"])
         for name, value in meta.get("inference", {}).items():
             if name in INFERENCE_SETTINGS:
@@ -428,7 +440,8 @@ class FutureDD:
         weights, tensors = read_tensors(directory / WEIGHTS), read_tensors(directory / TRAINER_WEIGHTS)
         try:
             config = FutureDDConfig.from_dict(meta["config"])
-            obs_normalizer, num_timesteps = Normalizer.from_dict(meta["obs_normalizer"]), int(meta["num_timesteps"])
+            obs_normalizer = normalizer_from_dict(meta["obs_normalizer"], config.obs_normalization)
+            num_timesteps = int(meta["num_timesteps"])
             optimizer_state = unflatten_state(trainer["optimizer"], tensors)
             torch_rng, data_rng, dataset = tensors["torch_rng"], trainer["data_rng"], trainer.get("dataset")
         except (KeyError, TypeError, ValueError) as err:

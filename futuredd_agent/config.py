@@ -13,6 +13,7 @@ from typing import Any
 
 SAMPLERS = ("ddpm", "ddim", "warm")
 START_PADDINGS = ("none", "first")
+OBS_NORMALIZATIONS = ("limits", "cdf")  # futuredd_agent.data.OBS_NORMALIZERS holds their classes
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,10 @@ class FutureDDConfig:
     # the observation entries plus w times the mean over the z entries, so that z's larger errors do not take the
     # shared U-Net's gradient from the observations that the actions are read from.
     latent_loss_weight: float | None = None
+    # How observations map onto the diffusion's [-1, 1]. "limits": each dim's data [min, max] (Diffuser's). "cdf":
+    # each dim's empirical CDF (Decision Diffuser's released code, the paper preset's), which a rare tail such as a
+    # flipped HalfCheetah's root angle cannot squeeze the common values by.
+    obs_normalization: str = "limits"
     # Diffusion over s = (o, z), temporal U-Net with classifier-free return guidance.
     diffusion_steps: int = 20
     unet_dim: int = 32
@@ -108,6 +113,8 @@ class FutureDDConfig:
         problems = []
         if self.plan_latent not in ("mean", "sample"):
             problems.append(f"plan_latent must be 'mean' or 'sample', not {self.plan_latent!r}")
+        if self.obs_normalization not in OBS_NORMALIZATIONS:
+            problems.append(f"obs_normalization must be one of {OBS_NORMALIZATIONS}, not {self.obs_normalization!r}")
         if self.start_padding not in START_PADDINGS:
             problems.append(f"start_padding must be one of {START_PADDINGS}, not {self.start_padding!r}")
         if self.horizon < 2 or not 1 <= self.history < self.horizon:
@@ -187,7 +194,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         horizon=100, history=20, diffusion_steps=200, unet_dim=128, unet_mults=(1, 4, 8),
         latent_dim=16, future_length=20, encoder_embed=512, encoder_layers=4, encoder_heads=4, encoder_dropout=0.1,
         batch_size=32, learning_rate=2e-4, ema_decay=0.995, ema_every=10, ema_start=2000,
-        ddim_steps=20, checkpoint_every=10_000, target_return=0.9,
+        ddim_steps=20, checkpoint_every=10_000, target_return=0.9, obs_normalization="cdf",
     ),
     "cpu": dict(start_padding="first", plan_latent="sample"),
 }

@@ -84,11 +84,83 @@ class Normalizer:
         return ((x + 1) / 2 * self._scale + self.low).astype(np.float32)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"low": self.low.tolist(), "high": self.high.tolist()}
+        return {"kind": "limits", "low": self.low.tolist(), "high": self.high.tolist()}
 
     @classmethod
     def from_dict(cls, data) -> Normalizer:
         return cls(np.asarray(data["low"], dtype=np.float32), np.asarray(data["high"], dtype=np.float32))
+
+
+#: Probabilities at which CDFNormalizer keeps each dim's quantiles: a piecewise-linear CDF of 1024 pieces.
+CDF_KNOTS = 1025
+
+
+@dataclass(frozen=True)
+class CDFNormalizer:
+    """Maps each dim through its empirical CDF onto [-1, 1], as Decision Diffuser's released code does. A rare
+    tail takes only its share of [-1, 1]: under the limits normalizer a few flipped HalfCheetah episodes (root
+    angle near pi) squeeze every upright angle into a twelfth of it, where a small error is a large rotation.
+
+    Each dim keeps its distinct quantiles (``values``) and the CDF there (``probs``), both increasing; ties (a
+    dim's point masses) are merged at their mid probability, and a constant dim maps to 0."""
+
+    values: tuple[np.ndarray, ...]
+    probs: tuple[np.ndarray, ...]
+
+    @classmethod
+    def fit(cls, data: np.ndarray, n_knots: int = CDF_KNOTS) -> CDFNormalizer:
+        grid = np.linspace(0.0, 1.0, n_knots)
+        quantiles = np.quantile(np.asarray(data, dtype=np.float64), grid, axis=0)
+        values, probs = [], []
+        for q in quantiles.T:
+            distinct, first, counts = np.unique(q, return_index=True, return_counts=True)
+            values.append(distinct.astype(np.float32))
+            probs.append(((grid[first] + grid[first + counts - 1]) / 2).astype(np.float32))
+        return cls(tuple(values), tuple(probs))
+
+    def normalize(self, x):
+        return self._map(x, self.values, self.probs, lambda y: 2 * y - 1)
+
+    def unnormalize(self, x):
+        return self._map(x, self.probs, self.values, lambda y: y, before=lambda y: (y + 1) / 2)
+
+    def _map(self, x, xp, fp, after, before=lambda y: y):
+        """Each dim of ``x`` through np.interp(xp[d], fp[d]), clipped at the ends; a tensor comes back as one."""
+        tensor = isinstance(x, torch.Tensor)
+        arr = before(x.detach().cpu().numpy() if tensor else np.asarray(x, dtype=np.float32))
+        if arr.shape[-1] != len(xp):
+            raise ValueError(f"expected {len(xp)} dims in the last axis; got shape {arr.shape}")
+        out = np.empty(arr.shape, dtype=np.float32)
+        for d, (xd, fd) in enumerate(zip(xp, fp, strict=True)):  # one knot: a constant dim, at probability 1/2
+            out[..., d] = np.interp(arr[..., d], xd, fd)
+        out = after(out).astype(np.float32)
+        return torch.as_tensor(out, device=x.device) if tensor else out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "cdf", "values": [v.tolist() for v in self.values], "probs": [p.tolist() for p in self.probs]}
+
+    @classmethod
+    def from_dict(cls, data) -> CDFNormalizer:
+        values = tuple(np.asarray(v, dtype=np.float32) for v in data["values"])
+        probs = tuple(np.asarray(p, dtype=np.float32) for p in data["probs"])
+        if len(values) != len(probs) or any(v.shape != p.shape or v.ndim != 1 or not len(v)
+                                            for v, p in zip(values, probs, strict=True)):
+            raise ValueError("a CDF normalizer needs, per dim, equally long non-empty lists of values and probs")
+        return cls(values, probs)
+
+
+#: ``FutureDDConfig.obs_normalization`` -> the normalizer class it fits.
+OBS_NORMALIZERS = {"limits": Normalizer, "cdf": CDFNormalizer}
+
+
+def normalizer_from_dict(data, expected: str) -> Normalizer | CDFNormalizer:
+    """A saved observation normalizer, which must be of the ``expected`` kind (the config's
+    ``obs_normalization``); one without a ``kind`` is a limits normalizer, as every one saved before the CDF's."""
+    kind = data.get("kind", "limits")
+    if kind != expected:
+        raise ValueError(f"the saved observation normalizer is {kind!r} where the config's obs_normalization is "
+                         f"{expected!r}")
+    return OBS_NORMALIZERS[kind].from_dict(data)
 
 
 def returns_to_go(rewards: np.ndarray, terminated: bool, config: FutureDDConfig) -> np.ndarray:
@@ -106,7 +178,7 @@ def returns_to_go(rewards: np.ndarray, terminated: bool, config: FutureDDConfig)
 class WindowSampler:
     """Samples training windows from episodes, all in numpy, as torch batches."""
 
-    def __init__(self, episodes: Episodes, config: FutureDDConfig, obs_normalizer: Normalizer,
+    def __init__(self, episodes: Episodes, config: FutureDDConfig, obs_normalizer: Normalizer | CDFNormalizer,
                  action_normalizer: Normalizer):
         self.config = config
         lengths = np.array([len(a) for a in episodes.actions])  # N_i; each has N_i + 1 rows

@@ -20,7 +20,7 @@ import sys
 
 from benchmarking.methods import METHODS
 from benchmarking.report import render_results
-from benchmarking.runs import ONLINE, RunSpec
+from benchmarking.runs import DIFFUSION_METHODS, ONLINE, RunSpec
 from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
 from offline_data.checkpoints import dataset_version
 from offline_data.collect import KINDS
@@ -39,6 +39,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--online-steps", type=int, default=50_000, help="env steps of the online SAC baselines")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per run")
     parser.add_argument("--preset", default="cpu", help="FutureDD config preset (cpu or paper)")
+    parser.add_argument("--config", default="", metavar="KEY=VALUE,...",
+                        help="FutureDD config overrides of the diffusion methods' runs, on top of --preset (the "
+                             "baselines have none); part of their run ids, e.g. obs_normalization=cdf")
     parser.add_argument("--out", default="runs/benchmark", help="results directory (one JSON per run)")
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--collect-missing", action="store_true", help="collect absent datasets first")
@@ -68,7 +71,7 @@ def specs_from(args: argparse.Namespace) -> list[RunSpec]:
     for seed in args.seeds:
         for task in args.tasks:
             specs += [RunSpec(m, task, kind, args.mask, seed, args.steps, args.episodes, args.preset,
-                              dataset_version=versions[task])
+                              config=args.config if m in DIFFUSION_METHODS else "", dataset_version=versions[task])
                       for kind in args.kinds for m in offline]
             specs += [RunSpec(m, task, ONLINE, args.mask, seed, args.online_steps, args.episodes, args.preset)
                       for m in online]

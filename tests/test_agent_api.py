@@ -209,6 +209,27 @@ def test_an_agent_saved_before_the_planning_fields_existed_loads_with_both_off(t
     assert (loaded.config.start_padding, loaded.config.plan_latent) == ("none", "mean")
 
 
+def test_a_cdf_normalized_agent_saves_loads_and_plans_alike_and_a_normalizer_of_another_kind_is_refused(
+        episodes, tmp_path):
+    agent = tiny_agent(obs_normalization="cdf").learn(episodes, total_steps=2, progress_bar=False)
+    agent.save(tmp_path / "agent")
+    path = tmp_path / "agent" / AGENT_JSON
+    meta = json.loads(path.read_text())
+    assert meta["obs_normalizer"]["kind"] == "cdf" and meta["config"]["obs_normalization"] == "cdf"
+    loaded = FutureDD.load(tmp_path / "agent")
+    env = gym.make("pomdp_envs/Hopper-D2-v0")
+    obs = np.stack([env.reset(seed=s)[0] for s in range(2)])
+    agent.set_random_seed(3)
+    loaded.set_random_seed(3)
+    assert np.array_equal(agent.predict(obs, episode_start=np.ones(2, bool))[0],
+                          loaded.predict(obs, episode_start=np.ones(2, bool))[0])
+    meta["config"]["obs_normalization"] = "limits"
+    path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="corrupt observation normalizer.*'cdf' where the config's "
+                                         "obs_normalization is 'limits'"):
+        FutureDD.load(tmp_path / "agent")
+
+
 def test_load_errors_are_clear(trained, tmp_path):
     with pytest.raises(FileNotFoundError, match="not a saved FutureDD agent"):
         FutureDD.load(tmp_path / "nothing")

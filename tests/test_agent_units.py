@@ -1,5 +1,6 @@
 """FutureDD's parts: KL, guidance, schedule, in-painting, windows and presets."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -8,7 +9,14 @@ import torch
 from torch.distributions import Normal, kl_divergence
 
 from futuredd_agent import PRESETS, VARIANTS, make_config
-from futuredd_agent.data import Episodes, Normalizer, WindowSampler
+from futuredd_agent.data import (
+    OBS_NORMALIZERS,
+    CDFNormalizer,
+    Episodes,
+    Normalizer,
+    WindowSampler,
+    normalizer_from_dict,
+)
 from futuredd_agent.diffusion import GaussianDiffusion, cosine_beta_schedule, guided_epsilon
 from futuredd_agent.model import FutureDDModel, first_row_on_padding
 from futuredd_agent.nets.future import gaussian_kl
@@ -274,3 +282,68 @@ def test_the_readme_lists_how_cpu_departs_from_paper_as_the_presets_say():
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     indented = "\n".join("  " + line for line in preset_differences_table().splitlines())
     assert indented in readme, "README's cpu-vs-paper table is stale: paste `python -m futuredd_agent.config`"
+
+
+def _flipped_angle_data(n=4000, seed=0):
+    """Two dims: a plain normal, and an angle near 0 with a tenth of its rows flipped near pi (HalfCheetah)."""
+    rng = np.random.default_rng(seed)
+    angle = np.where(rng.random(n) < 0.1, rng.normal(np.pi, 0.1, n), rng.normal(0.0, 0.1, n))
+    return np.c_[rng.normal(size=n), angle].astype(np.float32)
+
+
+def test_the_cdf_normalizer_spreads_what_a_rare_tail_squeezes_under_the_limits_one():
+    data = _flipped_angle_data()
+    upright = data[np.abs(data[:, 1]) < 1]
+    spread = {kind: np.ptp(np.percentile(cls.fit(data).normalize(upright)[:, 1], [5, 95]))
+              for kind, cls in OBS_NORMALIZERS.items()}
+    assert spread["limits"] < 0.2  # the middle 90% of the upright rows in a tenth of [-1, 1]
+    assert spread["cdf"] > 1.5  # in about 90% of its width of 2, as their share
+    y = CDFNormalizer.fit(data).normalize(data)
+    assert y.min() == -1 and y.max() == 1
+    assert np.percentile(y, [25, 75], axis=0) == pytest.approx(np.array([[-0.5, -0.5], [0.5, 0.5]]), abs=0.01)
+
+
+def test_the_cdf_normalizer_is_monotone_inverts_and_clips_outside_the_data():
+    data = _flipped_angle_data()
+    normalizer = CDFNormalizer.fit(data)
+    grid = np.linspace(-6, 6, 2001, dtype=np.float32)[:, None].repeat(2, axis=1)
+    y = normalizer.normalize(grid)
+    assert (np.diff(y, axis=0) >= 0).all() and (np.abs(y) <= 1).all()
+    assert y[0].tolist() == [-1, -1] and y[-1].tolist() == [1, 1]  # outside the data: clipped
+    assert normalizer.unnormalize(normalizer.normalize(data)) == pytest.approx(data, abs=1e-4)
+    as_tensor = normalizer.normalize(torch.as_tensor(data[:5]))
+    assert isinstance(as_tensor, torch.Tensor) and np.allclose(as_tensor.numpy(), normalizer.normalize(data[:5]))
+    with pytest.raises(ValueError, match="expected 2 dims"):
+        normalizer.normalize(data[:, :1])
+
+
+def test_the_cdf_normalizer_keeps_point_masses_and_constant_dims_apart():
+    """A constant dim maps to 0 and back; a dim of three values to three distinct levels, in order."""
+    rng = np.random.default_rng(0)
+    data = np.c_[np.full(300, 2.5), rng.integers(0, 3, 300)].astype(np.float32)
+    normalizer = CDFNormalizer.fit(data)
+    y = normalizer.normalize(data)
+    assert (y[:, 0] == 0).all() and normalizer.unnormalize(y)[:, 0].tolist() == [2.5] * 300
+    levels = [float(y[data[:, 1] == v, 1][0]) for v in (0, 1, 2)]
+    assert levels == sorted(levels) and len(set(levels)) == 3
+    assert normalizer.unnormalize(y) == pytest.approx(data)
+
+
+def test_saved_normalizers_come_back_of_their_kind_and_a_mismatch_or_bad_one_is_refused():
+    data = _flipped_angle_data(500)
+    for kind, cls in OBS_NORMALIZERS.items():
+        back = normalizer_from_dict(json.loads(json.dumps(cls.fit(data).to_dict())), kind)
+        assert isinstance(back, cls) and np.array_equal(back.normalize(data), cls.fit(data).normalize(data))
+    old = {"low": [0.0, 0.0], "high": [1.0, 1.0]}  # saved before normalizers had a kind
+    assert isinstance(normalizer_from_dict(old, "limits"), Normalizer)
+    with pytest.raises(ValueError, match="'limits' where the config's obs_normalization is 'cdf'"):
+        normalizer_from_dict(old, "cdf")
+    bad = {**CDFNormalizer.fit(data).to_dict(), "probs": [[0.5], [0.5]]}
+    with pytest.raises(ValueError, match="equally long"):
+        normalizer_from_dict(bad, "cdf")
+
+
+def test_obs_normalization_is_checked_and_the_paper_preset_uses_decision_diffusers_cdf():
+    assert make_config("paper").obs_normalization == "cdf" and make_config("cpu").obs_normalization == "limits"
+    with pytest.raises(ValueError, match="obs_normalization must be one of"):
+        make_config("cpu", obs_normalization="gauss")

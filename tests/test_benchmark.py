@@ -170,6 +170,10 @@ def test_online_methods_take_no_dataset_and_get_one_run_per_seed():
     assert [(s.method, s.kind, s.seed) for s in specs if s.seed == 0] == [
         ("dd", "medium-replay", 0), ("dd", "medium", 0), ("dd", "medium-expert", 0), ("sac_online", ONLINE, 0)]
     assert len(specs) == 8
+    specs = script.specs_from(script.parse_args(["--methods", "dd", "bc", "--kinds", "medium", "--seeds", "0",
+                                                 "--config", "obs_normalization=cdf"]))
+    assert [s.run_id for s in specs] == ["hopper-medium-v1-D2/dd[obs_normalization=cdf]/seed0",
+                                         "hopper-medium-v1-D2/bc/seed0"]  # the baselines have no config
 
 
 def test_rows_whose_runs_trained_on_different_data_are_named():
