@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from benchmarking.figure2 import SEEDS, TASKS, figure2_specs
+from benchmarking.figure2 import BASELINES, DIFFUSION, ONLINE_METHOD, SEEDS, TASKS, figure2_specs
 from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
 from pomdp_envs.cli import HelpFormatter
 
@@ -22,6 +22,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
+    methods = (*DIFFUSION, *BASELINES, ONLINE_METHOD)
+    parser.add_argument("--methods", nargs="+", default=list(methods), choices=methods,
+                        help="only these methods' runs of the grid (DD on F with dd), e.g. the baselines alone "
+                             "while a change to the diffusion methods is being decided")
     parser.add_argument("--out", default="results/figure2", help="results directory (one JSON per run)")
     parser.add_argument("--save-agents", default="runs/figure2/agents",
                         help="keep every run's trained agent under this folder, as <folder>/<run id>")
@@ -35,9 +39,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def specs_of(args: argparse.Namespace):
+    return [spec for spec in figure2_specs(args.tasks, args.seeds) if spec.method in args.methods]
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
-    specs = figure2_specs(args.tasks, args.seeds)
+    specs = specs_of(args)
     collect_missing(specs, args.root)
     return sweep_and_report(specs, args)
 

@@ -37,3 +37,16 @@ def test_every_committed_figure2_result_is_a_finished_run_of_the_grid():
         spec = RunSpec(**record["spec"])
         assert spec.run_id in grid, f"{spec.run_id} is not a run of the Figure-2 grid"
         assert finished(grid[spec.run_id], RESULTS)
+
+
+def test_the_sweep_script_can_run_some_methods_of_the_grid_alone():
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "figure2_sweep.py"
+    spec = importlib.util.spec_from_file_location("figure2_sweep_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    everything = script.specs_of(script.parse_args([]))
+    assert [s.run_id for s in everything] == [s.run_id for s in figure2.figure2_specs()]
+    baselines = script.specs_of(script.parse_args(["--methods", *figure2.BASELINES, "--seeds", "1"]))
+    assert baselines == [s for s in everything if s.method in figure2.BASELINES and s.seed == 1] and baselines
