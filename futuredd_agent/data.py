@@ -99,7 +99,7 @@ CDF_KNOTS = 1025
 class CDFNormalizer:
     """Maps each dim through its empirical CDF onto [-1, 1], as Decision Diffuser's released code does. A rare
     tail takes only its share of [-1, 1]: under the limits normalizer a few flipped HalfCheetah episodes (root
-    angle near pi) squeeze every upright angle into a twelfth of it, where a small error is a large rotation.
+    angle near pi) squeeze the upright angles into a sliver of it, where a small error is a large rotation.
 
     Each dim keeps its distinct quantiles (``values``) and the CDF there (``probs``), both increasing; ties (a
     dim's point masses) are merged at their mid probability, and a constant dim maps to 0."""
@@ -119,21 +119,21 @@ class CDFNormalizer:
         return cls(tuple(values), tuple(probs))
 
     def normalize(self, x):
-        return self._map(x, self.values, self.probs, lambda y: 2 * y - 1)
+        return 2 * self._interp(x, self.values, self.probs) - 1
 
     def unnormalize(self, x):
-        return self._map(x, self.probs, self.values, lambda y: y, before=lambda y: (y + 1) / 2)
+        return self._interp((x + 1) / 2, self.probs, self.values)
 
-    def _map(self, x, xp, fp, after, before=lambda y: y):
-        """Each dim of ``x`` through np.interp(xp[d], fp[d]), clipped at the ends; a tensor comes back as one."""
+    def _interp(self, x, xp, fp):
+        """Each dim of ``x`` through np.interp(xp[d], fp[d]), clipped at the ends (a constant dim has one knot, at
+        probability 1/2); a tensor comes back as one."""
         tensor = isinstance(x, torch.Tensor)
-        arr = before(x.detach().cpu().numpy() if tensor else np.asarray(x, dtype=np.float32))
+        arr = x.detach().cpu().numpy() if tensor else np.asarray(x, dtype=np.float32)
         if arr.shape[-1] != len(xp):
             raise ValueError(f"expected {len(xp)} dims in the last axis; got shape {arr.shape}")
         out = np.empty(arr.shape, dtype=np.float32)
-        for d, (xd, fd) in enumerate(zip(xp, fp, strict=True)):  # one knot: a constant dim, at probability 1/2
+        for d, (xd, fd) in enumerate(zip(xp, fp, strict=True)):
             out[..., d] = np.interp(arr[..., d], xd, fd)
-        out = after(out).astype(np.float32)
         return torch.as_tensor(out, device=x.device) if tensor else out
 
     def to_dict(self) -> dict[str, Any]:
