@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from scripts_module import load_script
 from stable_baselines3.common.callbacks import BaseCallback
 
 from benchmarking import sweep
@@ -159,13 +160,7 @@ def test_online_methods_take_no_dataset_and_get_one_run_per_seed():
         RunSpec("sac_online", "Hopper", "medium", "D2", 0, steps=10)
     with pytest.raises(ValueError, match="unknown dataset kind"):
         RunSpec("td3bc", "Hopper", ONLINE, "D2", 0, steps=10)
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parent.parent / "scripts" / "benchmark.py"
-    spec = importlib.util.spec_from_file_location("benchmark_script", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("scripts/benchmark.py")
     specs = script.specs_from(script.parse_args(["--methods", "dd", "sac_online", "--seeds", "0", "1"]))
     assert [(s.method, s.kind, s.seed) for s in specs if s.seed == 0] == [
         ("dd", "medium-replay", 0), ("dd", "medium", 0), ("dd", "medium-expert", 0), ("sac_online", ONLINE, 0)]
@@ -316,15 +311,9 @@ def test_a_result_written_before_a_spec_field_existed_still_counts_as_finished(t
 
 def test_collect_missing_collects_only_absent_datasets_under_the_default_root(tmp_path, monkeypatch):
     """--collect-missing without --root looks where the runs will load from: $MINARI_DATASETS_PATH."""
-    import importlib.util
-    from pathlib import Path
-
     import offline_data.build as build
 
-    path = Path(__file__).resolve().parent.parent / "scripts" / "benchmark.py"
-    spec = importlib.util.spec_from_file_location("benchmark_script", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("scripts/benchmark.py")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     present = RunSpec("bc", "Hopper", "medium", "D2", 0, steps=3)
     (tmp_path / present.dataset_id).mkdir(parents=True)

@@ -1,9 +1,9 @@
 """Every script's --help shows the defaults (pomdp_envs.cli.HelpFormatter) and its description as written."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
+from scripts_module import load_script
 
 REPO = Path(__file__).resolve().parent.parent
 #: (script, arguments before --help, an option and the default its help must show)
@@ -14,6 +14,7 @@ SCRIPTS = [
     ("scripts/collect_datasets.py", [], "--num-envs", "16"),
     ("scripts/bench_collect.py", [], "--steps", "20000"),
     ("scripts/diagnose_latent.py", [], "--windows", "512"),
+    ("scripts/diagnose_data.py", [], "--flip-angle", "2.0"),
     ("scripts/train_behavior.py", ["train"], "--checkpoint-every", "20000"),
     ("scripts/train_behavior.py", ["merge"], "--out", "runs/behavior"),
     ("pomdp_envs/demo.py", [], "--seed", "0"),
@@ -21,10 +22,7 @@ SCRIPTS = [
 
 
 def _main(path: str):
-    spec = importlib.util.spec_from_file_location(Path(path).stem + "_script", REPO / path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.main
+    return load_script(path).main
 
 
 @pytest.mark.parametrize("path, before, option, default", SCRIPTS, ids=lambda v: v if isinstance(v, str) else None)

@@ -1,13 +1,13 @@
 """scripts/enjoy.py: plays a saved FutureDD agent or baseline on the env it was trained for (or --env), prints
 returns and normalized scores, caps episodes with --max-steps and records MP4s with --video."""
 
-import importlib.util
 import json
 import re
 from pathlib import Path
 
 import gymnasium as gym
 import pytest
+from scripts_module import load_script
 
 from baselines import TD3BC, OnlineSAC
 from benchmarking.saved import load_model, trained_env
@@ -17,9 +17,7 @@ from pomdp_envs.headless import INSTALL_HINT, has_display, headless_backend
 
 REPO = Path(__file__).resolve().parent.parent
 D2 = "pomdp_envs/Hopper-D2-v0"
-spec = importlib.util.spec_from_file_location("enjoy", REPO / "scripts" / "enjoy.py")
-enjoy = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(enjoy)
+enjoy = load_script("scripts/enjoy.py")
 
 
 @pytest.fixture(scope="module")

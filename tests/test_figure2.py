@@ -3,6 +3,8 @@
 from collections import Counter
 from pathlib import Path
 
+from scripts_module import load_script
+
 from benchmarking import figure2
 from benchmarking.report import load_results
 from benchmarking.runs import ONLINE, RunSpec, finished
@@ -40,12 +42,7 @@ def test_every_committed_figure2_result_is_a_finished_run_of_the_grid():
 
 
 def test_the_sweep_script_can_run_some_methods_of_the_grid_alone():
-    import importlib.util
-
-    path = Path(__file__).resolve().parent.parent / "scripts" / "figure2_sweep.py"
-    spec = importlib.util.spec_from_file_location("figure2_sweep_script", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("scripts/figure2_sweep.py")
     everything = script.specs_of(script.parse_args([]))
     assert [s.run_id for s in everything] == [s.run_id for s in figure2.figure2_specs()]
     baselines = script.specs_of(script.parse_args(["--methods", *figure2.BASELINES, "--seeds", "1"]))

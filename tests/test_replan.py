@@ -1,21 +1,15 @@
 """scripts/replan.py: saved agents re-evaluated with planning settings changed."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 from agent_job import tiny_agent, tiny_episodes
-
-SCRIPT = Path(__file__).parent.parent / "scripts" / "replan.py"
+from scripts_module import load_script
 
 
 @pytest.fixture(scope="module")
 def replan():
-    spec = importlib.util.spec_from_file_location("replan", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("scripts/replan.py")
 
 
 @pytest.fixture(scope="module")
