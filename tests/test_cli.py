@@ -15,6 +15,7 @@ SCRIPTS = [
     ("scripts/bench_collect.py", [], "--steps", "20000"),
     ("scripts/diagnose_latent.py", [], "--windows", "512"),
     ("scripts/diagnose_data.py", [], "--flip-angle", "2.0"),
+    ("scripts/compare_runs.py", [], "--min-seeds", "2"),
     ("scripts/train_behavior.py", ["train"], "--checkpoint-every", "20000"),
     ("scripts/train_behavior.py", ["merge"], "--out", "runs/behavior"),
     ("pomdp_envs/demo.py", [], "--seed", "0"),

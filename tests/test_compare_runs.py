@@ -1,0 +1,60 @@
+"""scripts/compare_runs.py: two results folders' cells set side by side on their common seeds, with Welch tests."""
+
+import dataclasses
+import json
+
+import pytest
+from scripts_module import load_script
+
+from benchmarking.runs import RunSpec
+
+compare = load_script("scripts/compare_runs.py")
+
+
+def write_runs(folder, method, scores, config="", kind="medium-expert"):
+    """One result JSON per seed (the benchmark's layout, the fields the comparison reads)."""
+    for seed, score in scores.items():
+        spec = RunSpec(method, "Hopper", kind, "D2", seed, 100, 10, config=config)
+        path = spec.result_path(folder)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"spec": dataclasses.asdict(spec), "scores": {"mean_normalized": score}}))
+
+
+def test_cells_meet_across_configs_on_their_common_seeds_and_the_tests_point_both_ways(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_runs(a, "dd", {0: 10.0, 1: 11.0, 2: 12.0, 3: 50.0})
+    write_runs(b, "dd", {0: 20.0, 1: 21.0, 2: 22.0}, config="obs_normalization=cdf")
+    write_runs(a, "bc", {0: 5.0, 1: 6.0})  # B has no BC: no row
+    [row] = compare.comparisons(a, b)
+    assert row["seeds"] == [0, 1, 2] and row["a"] == [10.0, 11.0, 12.0]  # seed 3 is A's alone
+    assert row["config_a"] == "" and row["config_b"] == "obs_normalization=cdf"
+    assert row["diff"] == pytest.approx(10.0)
+    assert row["p_b_above"] < 0.01 and row["p_b_below"] > 0.99
+    table = compare.markdown([row], a, b)
+    assert "| +10.0 |" in table and "[obs_normalization=cdf]" in table
+
+
+def test_too_few_common_seeds_leave_a_cell_out_and_nothing_left_is_an_error(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_runs(a, "dd", {0: 10.0, 1: 11.0})
+    write_runs(b, "dd", {1: 20.0, 2: 21.0})
+    assert compare.comparisons(a, b) == []  # one common seed
+    [row] = compare.comparisons(a, b, min_seeds=1)
+    assert row["p_b_above"] is None  # no test on one seed
+    with pytest.raises(ValueError, match="share no cell"):
+        compare.main([str(a), str(b)])
+
+
+def test_two_runs_of_one_cell_config_and_seed_in_a_folder_are_an_error(tmp_path):
+    write_runs(tmp_path / "x", "dd", {0: 1.0})
+    write_runs(tmp_path / "copy", "dd", {0: 2.0})
+    with pytest.raises(ValueError, match="two runs of"):
+        compare.seed_scores(tmp_path)
+
+
+def test_the_table_is_written_where_asked(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_runs(a, "futuredd", {0: 1.0, 1: 2.0})
+    write_runs(b, "futuredd", {0: 3.0, 1: 4.0})
+    assert compare.main([str(a), str(b), "--out", str(tmp_path / "t.md")]) == 0
+    assert (tmp_path / "t.md").read_text().strip() == capsys.readouterr().out.strip()
