@@ -63,9 +63,10 @@ class FutureDDConfig:
     # the observation entries plus w times the mean over the z entries, so that z's larger errors do not take the
     # shared U-Net's gradient from the observations that the actions are read from.
     latent_loss_weight: float | None = None
-    # How observations map onto the diffusion's [-1, 1]. "limits": each dim's data [min, max] (Diffuser's). "cdf":
-    # each dim's empirical CDF (Decision Diffuser's released code, the paper preset's), which a rare tail such as a
-    # flipped HalfCheetah's root angle cannot squeeze the common values by.
+    # How observations map onto the diffusion's [-1, 1]. "limits": each dim's data [min, max] (Diffuser's; the
+    # default, so that a config saved before the field existed keeps its meaning). "cdf": each dim's empirical CDF
+    # (Decision Diffuser's released code; both presets'), which a rare tail such as a flipped HalfCheetah's root
+    # angle cannot squeeze the common values by (README, "The observation normalizer").
     obs_normalization: str = "limits"
     # Diffusion over s = (o, z), temporal U-Net with classifier-free return guidance.
     diffusion_steps: int = 20
@@ -196,7 +197,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         batch_size=32, learning_rate=2e-4, ema_decay=0.995, ema_every=10, ema_start=2000,
         ddim_steps=20, checkpoint_every=10_000, target_return=0.9, obs_normalization="cdf",
     ),
-    "cpu": dict(start_padding="first", plan_latent="sample"),
+    "cpu": dict(start_padding="first", plan_latent="sample", obs_normalization="cdf"),
 }
 
 #: The paper's three methods, as overrides of a preset.

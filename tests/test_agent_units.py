@@ -9,6 +9,7 @@ import torch
 from torch.distributions import Normal, kl_divergence
 
 from futuredd_agent import PRESETS, VARIANTS, make_config
+from futuredd_agent.config import FutureDDConfig
 from futuredd_agent.data import (
     OBS_NORMALIZERS,
     CDFNormalizer,
@@ -343,7 +344,8 @@ def test_saved_normalizers_come_back_of_their_kind_and_a_mismatch_or_bad_one_is_
         normalizer_from_dict(bad, "cdf")
 
 
-def test_obs_normalization_is_checked_and_the_paper_preset_uses_decision_diffusers_cdf():
-    assert make_config("paper").obs_normalization == "cdf" and make_config("cpu").obs_normalization == "limits"
+def test_obs_normalization_is_checked_and_both_presets_use_decision_diffusers_cdf():
+    assert make_config("paper").obs_normalization == "cdf" and make_config("cpu").obs_normalization == "cdf"
+    assert FutureDDConfig().obs_normalization == "limits"  # what a config saved before the field meant
     with pytest.raises(ValueError, match="obs_normalization must be one of"):
         make_config("cpu", obs_normalization="gauss")
