@@ -461,7 +461,7 @@ def test_learn_takes_a_minari_id_a_minari_dataset_or_masked_arrays_alike(episode
     reference = _weights(runs[0])
     for agent in runs[1:]:
         assert all(torch.equal(reference[k], v) for k, v in _weights(agent).items())
-    assert np.array_equal(runs[0].obs_normalizer.low, runs[-1].obs_normalizer.low)
+    assert runs[0].obs_normalizer.to_dict() == runs[-1].obs_normalizer.to_dict()
 
 
 def test_learn_rejects_data_of_the_wrong_width(episodes):
