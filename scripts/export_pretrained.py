@@ -18,9 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
-from benchmarking.report import load_results
+from benchmarking.report import format_cell, load_results
 from benchmarking.runs import DIFFUSION_METHODS, RunSpec
 from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter
@@ -85,8 +83,7 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
                 f"{item['superseded_by']['mean_normalized']:.1f}, its agent was not kept)" if "superseded_by" in item
                 else "")
         lines.append(f"| {item['name']} | {item['env_id']} | {item['gradient_steps']} | {item['seed']}{note} | "
-                     f"{item['mean_normalized']:.1f} | {np.mean(s):.1f} ± {np.std(s, ddof=1) if len(s) > 1 else 0:.1f}"
-                     f" (n={len(s)}) | {item['git_commit']} |")
+                     f"{item['mean_normalized']:.1f} | {format_cell(s, count=True)} | {item['git_commit']} |")
     if missing:
         lines += ["", "The best seed's agent was not kept for these runs (rerun them with `scripts/benchmark.py "
                   "--save-agents`, then export again): " + ", ".join(
