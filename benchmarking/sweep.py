@@ -41,6 +41,7 @@ class SweepOutcome:
         return (f"{len(self.completed)} runs done, {len(self.skipped)} skipped (already done), {len(self.failed)} "
                 f"failed, {len(self.deferred)} not started (would end after the finish time)")
 
+
 #: What ``_run_safely`` returns in place of a traceback for a run it did not start.
 DEFERRED = "deferred"
 

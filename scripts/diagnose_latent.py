@@ -6,8 +6,10 @@
         --dataset pomdp/hopper/medium-v0 --env pomdp_envs/Hopper-D2-v0 --episodes 5
 
 Prints the statistics of ``futuredd_agent.diagnostics.latent_diagnostics`` (see
-its docstring for how to read them) and, with ``--episodes``, the agent's
-normalized score on the masked env; writes them all to ``--out``.
+its docstring for how to read them; a DD agent has none) and of
+``planning_diagnostics`` (for DD too), both on ``--windows`` training windows,
+and, with ``--episodes``, the agent's normalized score on the masked env; writes
+them all to ``--out``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import torch
 import pomdp_envs  # noqa: F401  (registers the ids)
 from futuredd_agent import FutureDD
 from futuredd_agent.config import parse_overrides
-from futuredd_agent.diagnostics import latent_diagnostics
+from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root
 from offline_data.safe_io import write_json
@@ -64,12 +66,16 @@ def main(argv=None) -> None:
         report["train_s"] = time.perf_counter() - start
         if args.save:
             agent.save(args.save)
-    report.update(env=args.env, config=agent.config.to_dict(), latent=latent_diagnostics(agent, data, args.windows))
-    stats = report["latent"]
-    print(f"KL(q || N(0, I)) {stats['kl_standard']:.3f} nats   KL(q || prior) {stats['kl_prior']:.3f} nats")
-    for name in ("encoder_mu_std", "encoder_sigma", "prior_mu_std", "prior_sigma"):
-        print(f"{name:<16}" + " ".join(f"{v:6.3f}" for v in stats[name]))
-    print("inverse-dynamics MSE with z = " + ", ".join(f"{k} {v:.4f}" for k, v in stats["inverse_mse"].items()))
+    report.update(env=args.env, config=agent.config.to_dict())
+    if agent.config.uses_latent:
+        report["latent"] = stats = latent_diagnostics(agent, data, args.windows)
+        print(f"KL(q || N(0, I)) {stats['kl_standard']:.3f} nats   KL(q || prior) {stats['kl_prior']:.3f} nats")
+        for name in ("encoder_mu_std", "encoder_sigma", "prior_mu_std", "prior_sigma"):
+            print(f"{name:<16}" + " ".join(f"{v:6.3f}" for v in stats[name]))
+        print("inverse-dynamics MSE with z = " + ", ".join(f"{k} {v:.4f}" for k, v in stats["inverse_mse"].items()))
+    report["planning"] = plan = planning_diagnostics(agent, data, args.windows)
+    print(f"plan: next-observation MSE {plan['plan_next_obs_mse']:.4f}, action MSE {plan['plan_action_mse']:.4f} "
+          f"(the inverse dynamics on the data's next observation: {plan['inverse_on_data_mse']:.4f})")
     if args.episodes:
         from benchmarking.harness import evaluate
 

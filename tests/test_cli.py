@@ -1,11 +1,8 @@
 """Every script's --help shows the defaults (pomdp_envs.cli.HelpFormatter) and its description as written."""
 
-from pathlib import Path
-
 import pytest
 from scripts_module import load_script
 
-REPO = Path(__file__).resolve().parent.parent
 #: (script, arguments before --help, an option and the default its help must show)
 SCRIPTS = [
     ("scripts/quickstart.py", [], "--out", "runs/quickstart"),

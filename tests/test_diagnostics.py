@@ -84,6 +84,10 @@ def test_diagnose_script_trains_saves_and_reloads(tiny_hopper, tmp_path):
     for key in ("kl_standard", "kl_prior", "encoder_mu_std", "prior_mu_std"):  # the same EMA nets and windows
         assert loaded["latent"][key] == pytest.approx(trained["latent"][key], rel=1e-5)
     assert loaded["latent"]["inverse_mse"] == pytest.approx(trained["latent"]["inverse_mse"], rel=1e-5)
+    assert loaded["planning"]["plan_action_mse"] == pytest.approx(trained["planning"]["plan_action_mse"], rel=1e-5)
+    main([*common, "--train-steps", "2", "--set", "latent_dim=0", "batch_size=4", "--out", str(tmp_path / "dd.json")])
+    dd = json.loads((tmp_path / "dd.json").read_text())
+    assert "latent" not in dd and dd["planning"]["plan_action_mse"] > 0  # DD has no latent, but plans
 
 
 def test_the_encoder_z_plan_bypasses_the_prior_and_dd_has_none(hopper_random_episodes):
