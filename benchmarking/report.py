@@ -121,13 +121,15 @@ def markdown_table(records: list[dict]) -> str:
 
 
 #: The smallest POMDP gap (normalized points) whose shares the gap table shows: below it the mask costs the
-#: reference nothing measurable, and a share of a near-zero gap is noise in the hundreds of percent.
+#: reference nothing measurable, and a share of a near-zero gap is noise in the hundreds of percent. A gap must
+#: also be significant (the reference higher on the full state, one-sided Welch p < ``SIGNIFICANCE``): a share
+#: of a gap smaller than its seeds' spread is that spread's noise (1.4 points over a std of 7.9 read 3264%).
 MIN_GAP = 1.0
 
 
 def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", reference: str = "dd") -> str:
     """The POMDP gap per dataset: ``reference`` on the full state minus ``reference`` under the ``partial`` mask,
-    and the share of it each method closes under the mask, (method - reference) / gap."""
+    and the share of it each method closes under the mask, (method - reference) / gap, where the gap is one."""
     rows, methods, cells = score_cells(records)
     specs = {RunSpec(**record["spec"]).row: RunSpec(**record["spec"]) for record in records}
     by_dataset: dict[str, dict[str, str]] = {}
@@ -137,27 +139,31 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
             by_dataset.setdefault(spec.dataset, {})[spec.mask] = row
     others = [m for m in methods if m != reference]
     lines = [f"| dataset | {METHODS[reference].label} on {full} | {METHODS[reference].label} on {partial} | gap | "
-             + " | ".join(f"share closed: {METHODS[m].label}" for m in others) + " |",
-             "|---|---|---|---|" + "---|" * len(others)]
+             "p (gap > 0) | " + " | ".join(f"share closed: {METHODS[m].label}" for m in others) + " |",
+             "|---|---|---|---|---|" + "---|" * len(others)]
     for dataset, rows in by_dataset.items():
         full_scores = cells.get((rows.get(full), reference))
         partial_scores = cells.get((rows.get(partial), reference))
         if not full_scores or not partial_scores:
             continue
         gap = float(np.mean(full_scores) - np.mean(partial_scores))
+        p = welch_p(full_scores, partial_scores)
+        measured = gap >= MIN_GAP and p is not None and p < SIGNIFICANCE
         shares = []
         for m in others:
             scores = cells.get((rows[partial], m))
-            shares.append("–" if not scores or gap < MIN_GAP else
-                          f"{100 * (np.mean(scores) - np.mean(partial_scores)) / gap:.0f}%")
+            shares.append(f"{100 * (np.mean(scores) - np.mean(partial_scores)) / gap:.0f}%" if scores and measured
+                          else "–")
         lines.append(f"| {dataset} | {format_cell(full_scores)} | {format_cell(partial_scores)} | {gap:.1f} | "
-                     + " | ".join(shares) + " |")
+                     f"{'–' if p is None else f'{p:.2g}'} | " + " | ".join(shares) + " |")
     if len(lines) == 2:
         raise ValueError(f"no dataset has {METHODS[reference].label} results under both {full} and {partial}")
     lines += ["", f"Gap: the mean normalized score of {METHODS[reference].label} on the full state ({full}) minus "
               f"under {partial}. Share closed: (method − {METHODS[reference].label}) / gap, both under {partial}; "
-              f"negative where the method scores below it; – where the gap is under {MIN_GAP:g} point, as there is "
-              "nothing to close."]
+              f"negative where the method scores below it. p: one-sided Welch t-test, H1: {METHODS[reference].label} "
+              f"scores higher on {full} (– with fewer than 2 seeds on a side). Shares are shown only where the gap "
+              f"is measured: at least {MIN_GAP:g} point and p < {SIGNIFICANCE}; elsewhere (–) there is no gap "
+              "to close that its seeds can tell from noise."]
     return "\n".join(lines)
 
 

@@ -34,18 +34,25 @@ def test_futuredd_is_marked_where_it_beats_dd_with_p_below_0_05():
 
 
 def test_the_pomdp_gap_and_the_share_each_method_closes():
-    records = [_record("dd", "medium", s, v, mask="F") for s, v in enumerate([50.0, 70.0])]
-    records += [_record("dd", "medium", s, v) for s, v in enumerate([10.0, 30.0])]
+    records = [_record("dd", "medium", s, v, mask="F") for s, v in enumerate([55.0, 65.0])]
+    records += [_record("dd", "medium", s, v) for s, v in enumerate([15.0, 25.0])]
     records += [_record("futuredd", "medium", s, v) for s, v in enumerate([30.0, 40.0])]
     records += [_record("bc", "medium", s, v) for s, v in enumerate([0.0, 10.0])]
     records += [_record("dd", "medium-expert", 0, 5.0)]  # no full-state run: no gap row
     lines = pomdp_gap_table(records).splitlines()
-    assert lines[0] == "| dataset | DD on F | DD on D2 | gap | share closed: FutureDD | share closed: BC |"
-    assert lines[2] == "| hopper-medium | 60.0 ± 14.1 | 20.0 ± 14.1 | 40.0 | 38% | -38% |"
+    assert lines[0] == "| dataset | DD on F | DD on D2 | gap | p (gap > 0) | share closed: FutureDD | share closed: BC |"
+    assert welch_p([55.0, 65.0], [15.0, 25.0]) == pytest.approx(0.0149, abs=1e-4)
+    assert lines[2] == "| hopper-medium | 60.0 ± 7.1 | 20.0 ± 7.1 | 40.0 | 0.015 | 38% | -38% |"
     assert len([line for line in lines if line.startswith("| hopper")]) == 1
     # DD on D2 at DD on F's level: no gap, so no shares (a share of -0.5 points would read -2000%)
     level = [r for r in records if r["spec"]["mask"] == "F"] + [
         _record("dd", "medium", s, v) for s, v in enumerate([60.0, 60.5])] + records[4:]
-    assert pomdp_gap_table(level).splitlines()[2] == "| hopper-medium | 60.0 ± 14.1 | 60.2 ± 0.4 | -0.2 | – | – |"
+    assert pomdp_gap_table(level).splitlines()[2] == "| hopper-medium | 60.0 ± 7.1 | 60.2 ± 0.4 | -0.2 | 0.52 | – | – |"
+    # a gap of 2 points within seeds 10 points apart is not measured: no shares; one seed on a side: no test
+    noisy = [r for r in records if r["spec"]["mask"] == "F"] + [
+        _record("dd", "medium", s, v) for s, v in enumerate([53.0, 63.0])] + records[4:]
+    assert pomdp_gap_table(noisy).splitlines()[2] == "| hopper-medium | 60.0 ± 7.1 | 58.0 ± 7.1 | 2.0 | 0.4 | – | – |"
+    single = records[:1] + records[2:]
+    assert pomdp_gap_table(single).splitlines()[2] == "| hopper-medium | 55.0 (n=1) | 20.0 ± 7.1 | 35.0 | – | – | – |"
     with pytest.raises(ValueError, match="under both F and D2"):
         pomdp_gap_table(records[2:])
