@@ -40,7 +40,8 @@ def test_the_pomdp_gap_and_the_share_each_method_closes():
     records += [_record("bc", "medium", s, v) for s, v in enumerate([0.0, 10.0])]
     records += [_record("dd", "medium-expert", 0, 5.0)]  # no full-state run: no gap row
     lines = pomdp_gap_table(records).splitlines()
-    assert lines[0] == "| dataset | DD on F | DD on D2 | gap | p (gap > 0) | share closed: FutureDD | share closed: BC |"
+    assert lines[0] == ("| dataset | DD on F | DD on D2 | gap | p (gap > 0) | share closed: FutureDD | "
+                        "share closed: BC |")
     assert welch_p([55.0, 65.0], [15.0, 25.0]) == pytest.approx(0.0149, abs=1e-4)
     assert lines[2] == "| hopper-medium | 60.0 ± 7.1 | 20.0 ± 7.1 | 40.0 | 0.015 | 38% | -38% |"
     assert len([line for line in lines if line.startswith("| hopper")]) == 1
