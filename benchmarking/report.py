@@ -129,7 +129,8 @@ MIN_GAP = 1.0
 
 def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", reference: str = "dd") -> str:
     """The POMDP gap per dataset: ``reference`` on the full state minus ``reference`` under the ``partial`` mask,
-    and the share of it each method closes under the mask, (method - reference) / gap, where the gap is measured (``MIN_GAP``)."""
+    and the share of it each method closes under the mask, (method - reference) / gap, where the gap is measured
+    (``MIN_GAP``)."""
     rows, methods, cells = score_cells(records)
     specs = {RunSpec(**record["spec"]).row: RunSpec(**record["spec"]) for record in records}
     by_dataset: dict[str, dict[str, str]] = {}
