@@ -138,7 +138,7 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
         spec = specs[row]
         if spec.kind != ONLINE:
             by_dataset.setdefault(spec.dataset, {})[spec.mask] = row
-    others = [m for m in methods if m != reference]
+    others = [m for m in methods if m != reference and METHODS[m].offline]  # an online method has no dataset row
     lines = [f"| dataset | {METHODS[reference].label} on {full} | {METHODS[reference].label} on {partial} | gap | "
              "p (gap > 0) | " + " | ".join(f"share closed: {METHODS[m].label}" for m in others) + " |",
              "|---|---|---|---|---|" + "---|" * len(others)]

@@ -39,6 +39,7 @@ def test_the_pomdp_gap_and_the_share_each_method_closes():
     records += [_record("futuredd", "medium", s, v) for s, v in enumerate([30.0, 40.0])]
     records += [_record("bc", "medium", s, v) for s, v in enumerate([0.0, 10.0])]
     records += [_record("dd", "medium-expert", 0, 5.0)]  # no full-state run: no gap row
+    records += [_record("sac_online", ONLINE, 0, 9.0)]  # online: a row of its own, no share column
     lines = pomdp_gap_table(records).splitlines()
     assert lines[0] == ("| dataset | DD on F | DD on D2 | gap | p (gap > 0) | share closed: FutureDD | "
                         "share closed: BC |")
