@@ -82,19 +82,21 @@ def check_method(name: str) -> Method:
 
 def train_method(name: str, env_id: str, dataset, steps: int, seed: int, preset: str = "cpu",
                  progress: ProgressFn | None = None, progress_bar: bool = False, checkpoint_dir=None,
-                 overrides: dict[str, Any] | None = None):
+                 overrides: dict[str, Any] | None = None, env_kwargs: dict[str, Any] | None = None):
     """Build ``name`` for the masked ``env_id`` and train it: on ``dataset`` (a ``MaskedDataset``
     with the env's mask) for ``steps`` gradient steps, or online for ``steps`` env steps.
 
     With ``checkpoint_dir``, training checkpoints there and resumes from what it holds. ``overrides``: FutureDD
-    config fields on top of ``preset`` (FutureDD's methods only)."""
+    config fields on top of ``preset`` (FutureDD's methods only). ``env_kwargs``: ``gym.make``'s for ``env_id``,
+    e.g. a mask that is not the id's preset."""
     method = check_method(name)
     from pomdp_envs import get_mask
 
-    env = gym.make(env_id)
+    env_kwargs = env_kwargs or {}
+    env = gym.make(env_id, **env_kwargs)
     observation_space, action_space = env.observation_space, env.action_space
     env.close()
-    model = method.build(observation_space, action_space, env_id, seed, get_mask(env_id), preset=preset,
+    model = method.build(observation_space, action_space, env_id, seed, get_mask(env_id, **env_kwargs), preset=preset,
                          **(overrides or {}))
     callback = None if progress is None else ProgressCallback(progress, steps)
     resuming = {"checkpoint_dir": checkpoint_dir, "resume": checkpoint_dir is not None}

@@ -26,6 +26,8 @@ from typing import Any
 from benchmarking.methods import DIFFUSION_METHODS, check_method
 from futuredd_agent.config import FutureDDConfig, make_config, parse_overrides
 from offline_data.safe_io import write_json
+from pomdp_envs.masks import PRESETS
+from pomdp_envs.registry import env_id as pomdp_env_id
 
 #: ``report(run_id, phase, done, total)``: how a run tells the sweep where it is.
 Reporter = Callable[[str, str, int, int], None]
@@ -39,7 +41,7 @@ class RunSpec:
     method: str
     task: str  # a base task with datasets, e.g. "Hopper"
     kind: str  # a dataset kind, e.g. "medium-replay"; ONLINE for methods that learn on the env
-    mask: str  # a pomdp_envs mask preset, e.g. "D2"
+    mask: str  # a pomdp_envs mask: a preset, e.g. "D2", or for offline methods any spec, e.g. "drop:8"
     seed: int
     steps: int  # gradient steps (offline methods) or env steps (online methods)
     eval_episodes: int = 10
@@ -60,6 +62,11 @@ class RunSpec:
         elif self.kind != ONLINE:
             raise ValueError(f"{self.method} learns online, without a dataset: its kind must be {ONLINE!r}, "
                              f"not {self.kind!r}")
+        if self.mask not in PRESETS:
+            if not offline:  # OnlineSAC saves a registered env id, which names a preset
+                raise ValueError(f"{self.method} learns online on a preset's id: its mask must be one of "
+                                 f"{', '.join(PRESETS)}, not {self.mask!r}")
+            self.observation_mask()  # a spec the task's layout cannot resolve raises now
         if self.config and self.method not in DIFFUSION_METHODS:
             raise ValueError(f"config overrides are for {', '.join(DIFFUSION_METHODS)}, not {self.method}")
         if self.method in DIFFUSION_METHODS:
@@ -78,7 +85,25 @@ class RunSpec:
 
     @property
     def env_id(self) -> str:
-        return f"pomdp_envs/{self.task}-{self.mask}-v0"
+        """The preset's registered id, or for another mask the task's configurable id (made with ``env_kwargs``)."""
+        return pomdp_env_id(self.task, self.mask if self.mask in PRESETS else None)
+
+    @property
+    def env_kwargs(self) -> dict[str, str]:
+        """``gym.make``'s keyword arguments for ``env_id``: the mask, unless the id names it."""
+        return {} if self.mask in PRESETS else {"mask": self.mask}
+
+    def observation_mask(self):
+        """The run's ``ObservationMask``, resolved against the task's layout."""
+        from pomdp_envs import get_mask
+
+        return get_mask(self.env_id, **self.env_kwargs)
+
+    def load_dataset(self):
+        """The run's dataset (from the current Minari root) under the run's mask."""
+        from offline_data.loading import load_masked
+
+        return load_masked(self.dataset_id, self.observation_mask())
 
     @property
     def row(self) -> str:
@@ -97,7 +122,7 @@ class RunSpec:
     @property
     def run_id(self) -> str:
         method = f"{self.method}[{self.config}]" if self.config else self.method
-        return f"{self.dataset}-{self.mask}/{method}/seed{self.seed}"
+        return f"{self.dataset}-{_path_safe(self.mask)}/{method}/seed{self.seed}"
 
     @property
     def episode_seed(self) -> int:
@@ -111,6 +136,11 @@ class RunSpec:
     def checkpoint_path(self, results_dir: str | Path) -> Path:
         """Where the run's training checkpoints until its result is written."""
         return Path(results_dir) / ".checkpoints" / self.run_id
+
+
+def _path_safe(mask: str) -> str:
+    """A mask spec as a folder name's part: ``drop:8,9`` is ``drop8_9`` (presets stay as they are)."""
+    return mask.replace(":", "").replace(",", "_")
 
 
 def finished(spec: RunSpec, results_dir: str | Path) -> bool:
@@ -157,7 +187,6 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
 
     from benchmarking.harness import evaluate
     from benchmarking.methods import model_config, train_method
-    from offline_data.loading import load_masked
     from offline_data.minari_write import minari_root
 
     torch.set_num_threads(torch_threads)
@@ -172,17 +201,17 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     data = None
     if check_method(spec.method).offline:
         with minari_root(datasets_root):
-            data = load_masked(spec.dataset_id, spec.env_id)
+            data = spec.load_dataset()
     checkpoint_dir = spec.checkpoint_path(results_dir)
     model = train_method(spec.method, spec.env_id, data, spec.steps, spec.seed, spec.preset,
                          progress=lambda d, t: say("train", d, t), checkpoint_dir=checkpoint_dir,
-                         overrides=spec.overrides())
+                         overrides=spec.overrides(), env_kwargs=spec.env_kwargs)
     trained = time.perf_counter()
     if model_dir is not None:
         model.save(model_dir)
     say("evaluate", 0, spec.eval_episodes)  # the clock keeps the time to here should evaluation be cut off
     result = evaluate(model, spec.env_id, spec.eval_episodes, seed=spec.episode_seed, ref_scores=data,
-                      max_episode_steps=spec.max_episode_steps,
+                      max_episode_steps=spec.max_episode_steps, env_kwargs=spec.env_kwargs,
                       progress=lambda d, t: say("evaluate", d, t))
     end = time.perf_counter()
     record = {

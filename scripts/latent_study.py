@@ -93,7 +93,6 @@ def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
 
     from futuredd_agent import FutureDD
     from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
-    from offline_data.loading import load_masked
 
     path = out / "diagnostics" / f"{spec.run_id}.json"
     if path.exists():
@@ -101,7 +100,7 @@ def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
     torch.set_num_threads(1)
     agent = FutureDD.load(agents / spec.run_id)
     with minari_root(datasets_root):
-        data = load_masked(spec.dataset_id, spec.env_id)
+        data = spec.load_dataset()
     record = {"run_id": spec.run_id, "planning": planning_diagnostics(agent, data)}
     if agent.config.uses_latent:
         record["latent"] = latent_diagnostics(agent, data)

@@ -44,7 +44,6 @@ def evaluate_samplers(spec: RunSpec, out: Path, agents: Path, datasets_root) -> 
     import torch
 
     from futuredd_agent import FutureDD
-    from offline_data.loading import load_masked
 
     torch.set_num_threads(1)
 
@@ -56,11 +55,11 @@ def evaluate_samplers(spec: RunSpec, out: Path, agents: Path, datasets_root) -> 
         if agent is None:
             agent = FutureDD.load(agents / spec.run_id)
             with minari_root(datasets_root):
-                data = load_masked(spec.dataset_id, spec.env_id)
+                data = spec.load_dataset()
         agent.sampler, agent.sampling_steps = sampler, steps
         start = time.perf_counter()
         result = evaluate(agent, spec.env_id, spec.eval_episodes, seed=spec.episode_seed, ref_scores=data,
-                          progress=False)
+                          progress=False, env_kwargs=spec.env_kwargs)
         seconds = time.perf_counter() - start
         write_json(path, {"run_id": spec.run_id, "sampler": sampler, "sampling_steps": steps,
                           "scores": result.to_dict(), "evaluate_s": seconds,

@@ -53,17 +53,16 @@ def _evaluate(spec: RunSpec, agents: Path, weight: float, target: float, episode
 
     from benchmarking.harness import evaluate
     from futuredd_agent import FutureDD
-    from offline_data.loading import load_masked
 
     torch.set_num_threads(1)
     agent = FutureDD.load(agents / spec.run_id)
     with minari_root(root):
-        data = load_masked(spec.dataset_id, spec.env_id)
+        data = spec.load_dataset()
     agent.guidance_weight = weight
     agent.target_return = target * agent.target_return
     start = time.perf_counter()
     result = evaluate(agent, spec.env_id, episodes, seed=seed, ref_scores=data,
-                      max_episode_steps=spec.max_episode_steps)
+                      max_episode_steps=spec.max_episode_steps, env_kwargs=spec.env_kwargs)
     return agent.target_return, result.to_dict(), time.perf_counter() - start
 
 

@@ -295,6 +295,28 @@ def test_a_run_can_carry_futuredd_config_overrides():
         RunSpec("futuredd", "Hopper", "medium", "D2", 0, 10, config="latent_inpaint=z")
 
 
+def test_an_offline_run_can_take_a_mask_that_is_no_preset(tiny_hopper, tmp_path):
+    """drop:0,1 of Hopper (9 of 11 dims): the dataset and the evaluation env get the same mask, and the run id
+    names it without ':' or ','."""
+    from benchmarking.saved import load_model, trained_env
+
+    _, _, root = tiny_hopper
+    spec = RunSpec("dd", "Hopper", "medium", "drop:0,1", 0, steps=2, eval_episodes=1, max_episode_steps=5)
+    assert spec.run_id == "hopper-medium-drop0_1/dd/seed0" and spec.row == "hopper-medium (drop:0,1)"
+    assert spec.env_id == "pomdp_envs/Hopper-v0" and spec.env_kwargs == {"mask": "drop:0,1"}
+    assert spec.observation_mask().kept == tuple(range(2, 11))
+    record = run_one(spec, tmp_path, root, model_dir=tmp_path / "agent")
+    assert record["spec"]["mask"] == "drop:0,1" and len(record["scores"]["returns"]) == 1
+    assert finished(spec, tmp_path)
+    assert trained_env(tmp_path / "agent") == ("pomdp_envs/Hopper-v0", {"mask": "keep:2,3,4,5,6,7,8,9,10"})
+    assert load_model(tmp_path / "agent").observation_space.shape == (9,)
+    assert RunSpec("dd", "Hopper", "medium", "D2", 0, 2).env_kwargs == {}  # a preset's id names its mask
+    with pytest.raises(ValueError, match="out of range: valid indices are 0..10"):
+        RunSpec("dd", "Hopper", "medium", "drop:11", 0, 2)
+    with pytest.raises(ValueError, match="learns online on a preset's id"):
+        RunSpec("sac_online", "Hopper", ONLINE, "drop:0", 0, 2)
+
+
 @pytest.mark.parametrize("absent", ["config", "dataset_version"])
 def test_a_result_written_before_a_spec_field_existed_still_counts_as_finished(tmp_path, absent):
     spec = RunSpec("dd", "Hopper", "medium", "D2", 0, 10)
