@@ -29,6 +29,11 @@ def welch_p(values, baseline, alternative: str = "greater") -> float | None:
     return float(ttest_ind(values, baseline, equal_var=False, alternative=alternative).pvalue)
 
 
+def format_p(p: float | None) -> str:
+    """A p-value as every table prints it: 3 decimals, ``<0.001`` below that, ``–`` where no test ran."""
+    return "–" if p is None else "<0.001" if p < 0.001 else f"{p:.3f}"
+
+
 def load_results(results_dir: str | Path) -> list[dict]:
     """Every run's record under ``results_dir``; hidden folders (a running sweep's ``.checkpoints``, the
     temporary folders of atomic writes) are not read, so a sweep writing there is no reader's concern."""
@@ -156,7 +161,7 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
             shares.append(f"{100 * (np.mean(scores) - np.mean(partial_scores)) / gap:.0f}%" if scores and measured
                           else "–")
         lines.append(f"| {dataset} | {format_cell(full_scores)} | {format_cell(partial_scores)} | {gap:.1f} | "
-                     f"{'–' if p is None else f'{p:.2g}'} | " + " | ".join(shares) + " |")
+                     f"{format_p(p)} | " + " | ".join(shares) + " |")
     if len(lines) == 2:
         raise ValueError(f"no dataset has {METHODS[reference].label} results under both {full} and {partial}")
     lines += ["", f"Gap: the mean normalized score of {METHODS[reference].label} on the full state ({full}) minus "

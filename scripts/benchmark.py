@@ -33,8 +33,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         choices=list(METHODS))
     parser.add_argument("--tasks", nargs="+", default=["Hopper"])
     parser.add_argument("--kinds", nargs="+", default=["medium-replay", "medium", "medium-expert"], choices=KINDS)
-    parser.add_argument("--mask", default="D2", help="pomdp_envs mask: a preset (F, P, V, D2), or for offline methods any spec, e.g. drop:8 (run "
-                             "ids write it without ':' and with '_' for ',', e.g. drop8_9)")
+    parser.add_argument("--mask", default="D2",
+                        help="pomdp_envs mask: a preset (F, P, V, D2), or for offline methods any spec, e.g. drop:8 "
+                             "(run ids write it without ':' and with '_' for ',', e.g. drop8_9)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=1000, help="gradient steps of every offline method")
     parser.add_argument("--online-steps", type=int, default=50_000, help="env steps of the online SAC baselines")

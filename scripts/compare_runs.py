@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarking.methods import METHODS
-from benchmarking.report import KIND_ORDER, format_cell, load_results, welch_p
+from benchmarking.report import KIND_ORDER, format_cell, format_p, load_results, welch_p
 from benchmarking.runs import RunSpec
 from offline_data.safe_io import atomic_path
 from pomdp_envs.cli import HelpFormatter
@@ -71,16 +71,12 @@ def markdown(rows: list[dict], a: Path, b: Path) -> str:
         label = METHODS[r["method"]].label
         side_a = format_cell(r["a"], count=True) + (f" [{r['config_a']}]" if r["config_a"] else "")
         side_b = format_cell(r["b"], count=True) + (f" [{r['config_b']}]" if r["config_b"] else "")
-        p_above, p_below = (_p_text(p) for p in (r["p_b_above"], r["p_b_below"]))
+        p_above, p_below = (format_p(p) for p in (r["p_b_above"], r["p_b_below"]))
         lines.append(f"| {r['row']} | {label} ({r['steps']} steps) | {side_a} | {side_b} | {r['diff']:+.1f} | "
                      f"{p_above} | {p_below} |")
     lines += ["", "Normalized score (D4RL, x100): mean ± std (ddof=1) over the seeds both folders ran (n), each "
               "seed's mean over its evaluation episodes; p: one-sided Welch t-tests."]
     return "\n".join(lines)
-
-
-def _p_text(p: float | None) -> str:
-    return "–" if p is None else "<0.001" if p < 0.001 else f"{p:.3f}"
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarking.methods import DIFFUSION_METHODS
-from benchmarking.report import format_cell, load_results, welch_p
+from benchmarking.report import format_cell, format_p, load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
@@ -129,7 +129,7 @@ def table(out: Path) -> str:
                 continue
             cell = format_cell(values, count=True)
             p = welch_p(values, scores.get((row, BASELINE), [])) if name != BASELINE else None
-            cells.append(cell + (f", p={p:.3f}" if p is not None else ""))
+            cells.append(cell + (f", p={format_p(p)}" if p is not None else ""))
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
     lines += ["", "Normalized score: mean ± std (ddof=1) over seeds of each seed's mean over its evaluation episodes; "
               f"p: one-sided Welch t-test against {BASELINE} on the same dataset (H1: higher).", ""]

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarking import evaluate
-from benchmarking.report import format_cell, load_results, welch_p
+from benchmarking.report import format_cell, format_p, load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
@@ -104,7 +104,7 @@ def table(out: Path, speed: Path | None) -> str:
             paired = len(base) == len(values)
             p = welch_p(values, base, alternative="less") if paired and name != names[0] else None
             change = f"{np.mean(values) - np.mean(base):+.1f}" if paired and base else "–"
-            cells.append(change + (f" (p={p:.2f})" if p is not None else ""))
+            cells.append(change + (f" (p={format_p(p)})" if p is not None else ""))
             rate = rates.get((method, name))
             cells.append(f"{rate:.0f}" if rate else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")

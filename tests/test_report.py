@@ -49,11 +49,12 @@ def test_the_pomdp_gap_and_the_share_each_method_closes():
     # DD on D2 at DD on F's level: no gap, so no shares (a share of -0.5 points would read -2000%)
     level = [r for r in records if r["spec"]["mask"] == "F"] + [
         _record("dd", "medium", s, v) for s, v in enumerate([60.0, 60.5])] + records[4:]
-    assert pomdp_gap_table(level).splitlines()[2] == "| hopper-medium | 60.0 ± 7.1 | 60.2 ± 0.4 | -0.2 | 0.52 | – | – |"
+    assert pomdp_gap_table(level).splitlines()[2] == ("| hopper-medium | 60.0 ± 7.1 | 60.2 ± 0.4 | -0.2 | 0.516 | "
+                                                      "– | – |")
     # a gap of 2 points within seeds 10 points apart is not measured: no shares; one seed on a side: no test
     noisy = [r for r in records if r["spec"]["mask"] == "F"] + [
         _record("dd", "medium", s, v) for s, v in enumerate([53.0, 63.0])] + records[4:]
-    assert pomdp_gap_table(noisy).splitlines()[2] == "| hopper-medium | 60.0 ± 7.1 | 58.0 ± 7.1 | 2.0 | 0.4 | – | – |"
+    assert pomdp_gap_table(noisy).splitlines()[2] == "| hopper-medium | 60.0 ± 7.1 | 58.0 ± 7.1 | 2.0 | 0.402 | – | – |"
     single = records[:1] + records[2:]
     assert pomdp_gap_table(single).splitlines()[2] == "| hopper-medium | 55.0 (n=1) | 20.0 ± 7.1 | 35.0 | – | – | – |"
     with pytest.raises(ValueError, match="under both F and D2"):
