@@ -73,6 +73,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
 
     ``obs_eps_mse``: the denoiser's eps error on the observation channels of the planned rows, at noise steps
     K/4, K/2 and K-1 (with returns); the actions are read from these channels, so a latent that raises it hurts.
+    ``obs_eps_mse_per_dim``: the same per observation channel (the mask's kept dims, in order): a denoiser that
+    fails on a few channels, even at K-1 where eps is nearly its input, shows which.
     ``plan_next_obs_mse`` and ``plan_action_mse``: one plan per window from its history rows (z in-painted as
     deterministic planning does: the prior's mean, or a sample with plan_latent="sample"), against the data's
     next observation and action (both normalized). A broken planner shows errors far above the inverse dynamics'
@@ -94,13 +96,14 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
         states = torch.cat([obs, mu_q + log_std_q.exp() * torch.randn(mu_q.shape, generator=g)], dim=-1)
     planned_rows = (~history_rows & valid)[..., None].expand(-1, -1, obs_dim)
-    obs_eps = {}
+    obs_eps, obs_eps_per_dim = {}, {}
     for k in sorted({cfg.diffusion_steps // 4, cfg.diffusion_steps // 2, cfg.diffusion_steps - 1}):
         steps = torch.full((b,), k)
         noise = torch.randn(states.shape, generator=g)
         x_k = torch.where(model.known(history_rows), states, model.diffusion.q_sample(states, steps, noise))
         eps = model.unet(x_k * valid[..., None], steps, batch["returns"], torch.ones(b))
-        obs_eps[str(k)] = float(((eps - noise)[..., :obs_dim] ** 2)[planned_rows].mean())
+        per_dim = ((eps - noise)[..., :obs_dim] ** 2)[planned_rows].reshape(-1, obs_dim).mean(0)
+        obs_eps[str(k)], obs_eps_per_dim[str(k)] = float(per_dim.mean()), per_dim.tolist()
     history, target = obs[:, :c], float(agent.target_return)
 
     def draw(shape):
@@ -126,6 +129,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool))[:, 0]
     result = {
         "obs_eps_mse": obs_eps,
+        "obs_eps_mse_per_dim": obs_eps_per_dim,
         "plan_next_obs_mse": next_obs_mse,
         "plan_action_mse": action_mse,
         "inverse_on_data_mse": float(((on_data - data_action) ** 2).mean(-1)[has_action].mean()),

@@ -36,6 +36,8 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--dataset", required=True, help="a Minari id with full-state observations")
     parser.add_argument("--env", required=True, help="the masked pomdp_envs id the agent acts on")
+    parser.add_argument("--mask", default=None,
+                        help="a mask for a configurable --env id, e.g. drop:8 with pomdp_envs/HalfCheetah-v0")
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--model", default=None, help="a saved FutureDD agent; else one is trained")
     parser.add_argument("--train-steps", type=int, default=2000)
@@ -50,23 +52,25 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     report: dict = {"dataset": args.dataset}
+    env_kwargs = {} if args.mask is None else {"mask": args.mask}
+    mask = pomdp_envs.get_mask(args.env, **env_kwargs)
     if args.model is not None:
         agent = FutureDD.load(args.model)
         report["model"] = args.model
     else:
-        env = gym.make(args.env)
+        env = gym.make(args.env, **env_kwargs)
         agent = FutureDD(env.observation_space, env.action_space, config=args.preset, seed=args.seed,
-                         mask=pomdp_envs.get_mask(args.env), **parse_overrides(args.set))
+                         mask=mask, **parse_overrides(args.set))
         env.close()
     with minari_root(args.root):
-        data = load_masked(args.dataset, args.env)
+        data = load_masked(args.dataset, mask)
     if args.model is None:
         start = time.perf_counter()
         agent.learn(data, args.train_steps, progress_bar=True)
         report["train_s"] = time.perf_counter() - start
         if args.save:
             agent.save(args.save)
-    report.update(env=args.env, config=agent.config.to_dict())
+    report.update(env=args.env, **({"mask": args.mask} if args.mask else {}), config=agent.config.to_dict())
     if agent.config.uses_latent:
         report["latent"] = stats = latent_diagnostics(agent, data, args.windows)
         print(f"KL(q || N(0, I)) {stats['kl_standard']:.3f} nats   KL(q || prior) {stats['kl_prior']:.3f} nats")
@@ -76,10 +80,13 @@ def main(argv=None) -> None:
     report["planning"] = plan = planning_diagnostics(agent, data, args.windows)
     print(f"plan: next-observation MSE {plan['plan_next_obs_mse']:.4f}, action MSE {plan['plan_action_mse']:.4f} "
           f"(the inverse dynamics on the data's next observation: {plan['inverse_on_data_mse']:.4f})")
+    noisiest = max(plan["obs_eps_mse_per_dim"], key=int)
+    print(f"eps MSE at k={noisiest} per kept dim: " + " ".join(
+        f"{d}:{v:.3f}" for d, v in zip(mask.kept, plan["obs_eps_mse_per_dim"][noisiest], strict=True)))
     if args.episodes:
         from benchmarking.harness import evaluate
 
-        result = evaluate(agent, args.env, args.episodes, seed=1000)
+        result = evaluate(agent, args.env, args.episodes, seed=1000, env_kwargs=env_kwargs)
         report["evaluation"] = result.to_dict()
         print(f"normalized score {result.mean_normalized:.1f} over {args.episodes} episodes "
               f"(lengths {int(np.mean(result.lengths))} on average)")

@@ -56,10 +56,16 @@ def test_planning_diagnostics_see_a_broken_denoiser_and_a_broken_inverse(hopper_
     base = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
     assert set(base["obs_eps_mse"]) == {"5", "10", "19"} and base["n_windows"] == 32
     assert all(np.isfinite(v) for v in [*base["obs_eps_mse"].values(), base["plan_next_obs_mse"]])
+    per_dim = base["obs_eps_mse_per_dim"]  # every planned row has every channel: the channels' mean is the mean
+    assert all(len(per_dim[k]) == agent.ema.obs_dim and np.mean(per_dim[k]) == pytest.approx(base["obs_eps_mse"][k])
+               for k in per_dim)
     forward = agent.ema.unet.forward
     agent.ema.unet.forward = lambda x, *args: forward(x, *args) + 3.0  # every eps off by 3
     broken = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
     assert all(broken["obs_eps_mse"][k] > base["obs_eps_mse"][k] + 5.0 for k in base["obs_eps_mse"])
+    agent.ema.unet.forward = lambda x, *args: forward(x, *args) + 3.0 * (torch.arange(x.shape[-1]) == 2)  # dim 2 only
+    one = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)["obs_eps_mse_per_dim"]["19"]
+    assert int(np.argmax(np.subtract(one, per_dim["19"]))) == 2 and one[2] > per_dim["19"][2] + 5.0
     agent.ema.unet.forward = forward
     with torch.no_grad():
         agent.ema.inverse[-1].bias.add_(2.0)  # actions off by 2: the inverse's own error shows it
@@ -88,6 +94,11 @@ def test_diagnose_script_trains_saves_and_reloads(tiny_hopper, tmp_path):
     main([*common, "--train-steps", "2", "--set", "latent_dim=0", "batch_size=4", "--out", str(tmp_path / "dd.json")])
     dd = json.loads((tmp_path / "dd.json").read_text())
     assert "latent" not in dd and dd["planning"]["plan_action_mse"] > 0  # DD has no latent, but plans
+    masked = ["--dataset", "pomdp/hopper/medium-v0", "--env", "pomdp_envs/Hopper-v0", "--mask", "drop:0,1",
+              "--root", str(root), "--windows", "16", "--train-steps", "2", "--set", "latent_dim=0", "batch_size=4"]
+    main([*masked, "--out", str(tmp_path / "drop.json")])
+    drop = json.loads((tmp_path / "drop.json").read_text())
+    assert drop["mask"] == "drop:0,1" and len(drop["planning"]["obs_eps_mse_per_dim"]["19"]) == 9
 
 
 def test_the_encoder_z_plan_bypasses_the_prior_and_dd_has_none(hopper_random_episodes):
