@@ -81,6 +81,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     own error on the real next observation (``inverse_on_data_mse``). ``plan_with_encoder_z`` (with in-painted
     z): the same plans with the encoder's mean on the history rows, which has seen the future: what a prior that
     matched the encoder would give, so its distance to the first pair is the prior gap's cost.
+    ``plan_action_mse_with_true_dim``: the plan's action error with one planned dim of the next row set to the
+    data's, per kept dim: the dims whose plan errors cost the actions most drop it most.
     """
     if agent.obs_normalizer is None:
         raise ValueError("the agent is not trained yet: learn() or load() it first")
@@ -112,29 +114,40 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     has_action = batch["action_valid"][:, c - 1] & valid[:, c]
     data_action = batch["actions"][:, c - 1]
 
-    def plan_errors(history_z: torch.Tensor | None) -> tuple[float, float]:
+    lengths = torch.full((b,), c)
+
+    def action_mse(actions: torch.Tensor) -> float:
+        return float(((actions - data_action) ** 2).mean(-1)[has_action].mean())
+
+    def plan_errors(history_z: torch.Tensor | None) -> tuple[float, float, torch.Tensor]:
         rows = history if history_z is None else torch.cat([history, history_z], dim=-1)
-        actions, x0 = model.plan(rows, torch.full((b,), c), target, agent.guidance_weight, draw, "ddpm",
-                                 cfg.diffusion_steps)
-        return (float(((x0[:, c, :obs_dim] - obs[:, c]) ** 2).mean(-1)[has_action].mean()),
-                float(((actions - data_action) ** 2).mean(-1)[has_action].mean()))
+        actions, x0 = model.plan(rows, lengths, target, agent.guidance_weight, draw, "ddpm", cfg.diffusion_steps)
+        return float(((x0[:, c, :obs_dim] - obs[:, c]) ** 2).mean(-1)[has_action].mean()), action_mse(actions), x0
+
+    def with_true_dim(x0: torch.Tensor, d: int) -> torch.Tensor:
+        x0 = x0.clone()
+        x0[:, c, d] = obs[:, c, d]
+        return x0
 
     planned_z = None
     if cfg.uses_latent:
         planned_z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw,
                                  sample=cfg.plan_latent == "sample").reshape(b, c, -1)
         planned_z = first_row_on_padding(planned_z, batch["row_padding"][:, :c])  # one z, as predict repeats it
-    next_obs_mse, action_mse = plan_errors(planned_z)
+    next_obs_mse, plan_action_mse, x0 = plan_errors(planned_z)
     real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)
     on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool))[:, 0]
     result = {
         "obs_eps_mse": obs_eps,
         "obs_eps_mse_per_dim": obs_eps_per_dim,
         "plan_next_obs_mse": next_obs_mse,
-        "plan_action_mse": action_mse,
+        "plan_action_mse": plan_action_mse,
+        "plan_action_mse_with_true_dim": [action_mse(model.plan_actions(with_true_dim(x0, d), lengths))
+                                          for d in range(obs_dim)],
         "inverse_on_data_mse": float(((on_data - data_action) ** 2).mean(-1)[has_action].mean()),
         "n_windows": n_windows,
     }
     if cfg.uses_latent and cfg.inpaints_latent:
-        result["plan_with_encoder_z"] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(mu_q[:, :c]), strict=True))
+        result["plan_with_encoder_z"] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(mu_q[:, :c])[:2],
+                                                 strict=True))
     return result

@@ -202,14 +202,20 @@ class FutureDDModel(nn.Module):
 
         with conv_backend_for(2 * n * cfg.horizon, device):
             x0 = self._sample(denoise, shape, inpaint, clip, draw, sampler, steps, previous)
-        rows = torch.arange(n, device=device)
-        if not cfg.inverse_history:
+        return self.plan_actions(x0, lengths), x0
+
+    def plan_actions(self, x0: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """The actions f(x_0[len-1], x_0[len]) of denoised plans (n, horizon, state_dim) whose first ``lengths``
+        rows are the in-painted history."""
+        n, history = x0.shape[0], self.config.history
+        rows = torch.arange(n, device=x0.device)
+        if not self.config.inverse_history:
             pair = torch.stack([x0[rows, lengths - 1], x0[rows, lengths]], dim=1)
-            return self.inverse_actions(pair, pair.new_ones(n, 2, dtype=torch.bool))[:, 0], x0
+            return self.inverse_actions(pair, pair.new_ones(n, 2, dtype=torch.bool))[:, 0]
         # f on rows 0..len of x_0: the history rows hold the in-painted observations, so row len-1's past is the
         # env's real past. Only row len-1's action is kept.
-        actions = self.inverse_actions(x0[:, : cfg.history + 1], known[:, : cfg.history + 1, 0])
-        return actions[rows, lengths - 1], x0
+        real = torch.arange(history + 1, device=x0.device)[None] < lengths[:, None]
+        return self.inverse_actions(x0[:, : history + 1], real)[rows, lengths - 1]
 
     def _sample(self, denoise, shape, inpaint, clip, draw, sampler, steps, previous):
         cfg, diffusion = self.config, self.diffusion

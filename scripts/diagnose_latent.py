@@ -83,6 +83,8 @@ def main(argv=None) -> None:
     noisiest = max(plan["obs_eps_mse_per_dim"], key=int)
     print(f"eps MSE at k={noisiest} per kept dim: " + " ".join(
         f"{d}:{v:.3f}" for d, v in zip(mask.kept, plan["obs_eps_mse_per_dim"][noisiest], strict=True)))
+    print("plan action MSE with one dim's next value from the data: " + " ".join(
+        f"{d}:{v:.3f}" for d, v in zip(mask.kept, plan["plan_action_mse_with_true_dim"], strict=True)))
     if args.episodes:
         from benchmarking.harness import evaluate
 

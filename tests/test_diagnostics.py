@@ -74,6 +74,18 @@ def test_planning_diagnostics_see_a_broken_denoiser_and_a_broken_inverse(hopper_
     assert worse["plan_action_mse"] > base["plan_action_mse"] + 1.0
 
 
+def test_the_true_dim_swap_finds_the_one_planned_dim_the_actions_read(hopper_random_episodes):
+    agent = trained_agent(hopper_random_episodes, variant="dd")
+    obs_dim = agent.ema.obs_dim
+    with torch.no_grad():  # f reads the next row's dim 2 only: swapping in any other dim changes no action
+        agent.ema.inverse[0].weight[:, obs_dim:2 * obs_dim][:, torch.arange(obs_dim) != 2] = 0.0
+    result = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
+    swapped = result["plan_action_mse_with_true_dim"]
+    assert len(swapped) == obs_dim
+    assert all(swapped[d] == pytest.approx(result["plan_action_mse"], rel=1e-6) for d in range(obs_dim) if d != 2)
+    assert abs(swapped[2] - result["plan_action_mse"]) > 1e-4
+
+
 def test_diagnose_script_trains_saves_and_reloads(tiny_hopper, tmp_path):
     import json
     import runpy
