@@ -53,9 +53,26 @@ def load_results(results_dir: str | Path) -> list[dict]:
     return records
 
 
+def column(spec: dict) -> str:
+    """A run's table column: its method, with its FutureDD config overrides as in its run id (``dd[unet_dim=64]``),
+    so runs of one method under two configurations never share a cell."""
+    return spec["method"] + (f"[{spec['config']}]" if spec.get("config") else "")
+
+
+def column_method(col: str) -> str:
+    """The method of a column (``dd`` for ``dd[unet_dim=64]``)."""
+    return col.partition("[")[0]
+
+
+def column_label(col: str) -> str:
+    """A column's header: the method's label, with the column's config overrides after it."""
+    overrides = col.partition("[")[2][:-1]
+    return METHODS[column_method(col)].label + (f" [{overrides}]" if overrides else "")
+
+
 def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[str, str], list[float]]]:
-    """Rows (datasets, by task then the paper's kind order), methods (in ``METHODS`` order) and each cell's
-    per-seed scores."""
+    """Rows (datasets, by task then the paper's kind order), columns (methods in ``METHODS`` order, each one's
+    plain runs before its config overrides'; see ``column``) and each cell's per-seed scores."""
     cells: dict[tuple[str, str], list[float]] = defaultdict(list)
     row_keys: dict[str, tuple] = {}
     for record in records:
@@ -63,8 +80,9 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
         row = RunSpec(**spec).row
         row_keys[row] = (spec["task"], KIND_ORDER.get(spec["kind"], len(KIND_ORDER)), spec["kind"],
                          spec.get("dataset_version", 0), spec["mask"])
-        cells[(row, spec["method"])].append(record["scores"]["mean_normalized"])
-    methods = [m for m in METHODS if any(method == m for _, method in cells)]
+        cells[(row, column(spec))].append(record["scores"]["mean_normalized"])
+    order = list(METHODS)
+    methods = sorted({col for _, col in cells}, key=lambda col: (order.index(column_method(col)), col))
     return sorted(row_keys, key=row_keys.get), methods, cells
 
 
@@ -95,7 +113,7 @@ def markdown_table(records: list[dict]) -> str:
     rows, methods, cells = score_cells(records)
     if not rows:
         raise ValueError("no results to tabulate")
-    header = "| dataset | " + " | ".join(METHODS[m].label for m in methods) + " |"
+    header = "| dataset | " + " | ".join(column_label(m) for m in methods) + " |"
     lines = [header, "|---|" + "---|" * len(methods)]
     marked = False
     for row in rows:
@@ -143,9 +161,9 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
         spec = specs[row]
         if spec.kind != ONLINE:
             by_dataset.setdefault(spec.dataset, {})[spec.mask] = row
-    others = [m for m in methods if m != reference and METHODS[m].offline]  # an online method has no dataset row
+    others = [m for m in methods if m != reference and METHODS[column_method(m)].offline]  # online: no dataset row
     lines = [f"| dataset | {METHODS[reference].label} on {full} | {METHODS[reference].label} on {partial} | gap | "
-             "p (gap > 0) | " + " | ".join(f"share closed: {METHODS[m].label}" for m in others) + " |",
+             "p (gap > 0) | " + " | ".join(f"share closed: {column_label(m)}" for m in others) + " |",
              "|---|---|---|---|---|" + "---|" * len(others)]
     for dataset, rows in by_dataset.items():
         full_scores = cells.get((rows.get(full), reference))
@@ -186,7 +204,7 @@ def bar_chart(records: list[dict], path: str | Path, title: str = "") -> Path:
     for i, m in enumerate(methods):
         means = [np.mean(cells[(r, m)]) if cells.get((r, m)) else np.nan for r in rows]
         stds = [np.std(cells[(r, m)], ddof=1) if len(cells.get((r, m), [])) > 1 else 0.0 for r in rows]
-        ax.bar(x + (i - (len(methods) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=METHODS[m].label)
+        ax.bar(x + (i - (len(methods) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=column_label(m))
     ax.set_xticks(x, [row.replace(" (", "\n(") for row in rows])  # the mask under the dataset: long names fit
     ax.set_ylabel("normalized score")
     ax.axhline(0, color="black", linewidth=0.5)

@@ -6,8 +6,8 @@ from benchmarking.report import markdown_table, pomdp_gap_table, welch_p
 from benchmarking.runs import ONLINE, RunSpec
 
 
-def _record(method, kind, seed, score, mask="D2"):
-    return {"spec": RunSpec(method, "Hopper", kind, mask, seed, steps=1).__dict__,
+def _record(method, kind, seed, score, mask="D2", config=""):
+    return {"spec": RunSpec(method, "Hopper", kind, mask, seed, steps=1, config=config).__dict__,
             "scores": {"mean_normalized": score}}
 
 
@@ -18,6 +18,14 @@ def test_a_single_seed_cell_shows_n_1_and_the_note_says_so():
     assert lines[2] == "| hopper-medium (D2) | **15.0 ± 7.1** | – |"  # std with ddof=1
     assert lines[3] == "| hopper-online (D2) | – | **9.7 (n=1)** |"
     assert "mean ± std (ddof=1) over 1/2 seeds (n=1: a single seed, no std)" in lines[-1]
+
+
+def test_runs_of_one_method_under_another_config_get_a_column_of_their_own():
+    records = [_record("dd", "medium", s, v) for s, v in enumerate([10.0, 20.0])]
+    records += [_record("dd", "medium", 0, 40.0, config="unet_dim=64"), _record("bc", "medium", 0, 5.0)]
+    lines = markdown_table(records).splitlines()
+    assert lines[0] == "| dataset | DD | DD [unet_dim=64] | BC |"
+    assert lines[2] == "| hopper-medium (D2) | 15.0 ± 7.1 | **40.0 (n=1)** | 5.0 (n=1) |"
 
 
 def test_futuredd_is_marked_where_it_beats_dd_with_p_below_0_05():
