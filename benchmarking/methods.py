@@ -90,14 +90,13 @@ def train_method(name: str, env_id: str, dataset, steps: int, seed: int, preset:
     config fields on top of ``preset`` (FutureDD's methods only). ``env_kwargs``: ``gym.make``'s for ``env_id``,
     e.g. a mask that is not the id's preset."""
     method = check_method(name)
-    from pomdp_envs import get_mask
+    import pomdp_envs  # noqa: F401  (registers the ids)
 
-    env_kwargs = env_kwargs or {}
-    env = gym.make(env_id, **env_kwargs)
+    env = gym.make(env_id, **(env_kwargs or {}))
     observation_space, action_space = env.observation_space, env.action_space
+    mask = env.get_wrapper_attr("observation_mask")
     env.close()
-    model = method.build(observation_space, action_space, env_id, seed, get_mask(env_id, **env_kwargs), preset=preset,
-                         **(overrides or {}))
+    model = method.build(observation_space, action_space, env_id, seed, mask, preset=preset, **(overrides or {}))
     callback = None if progress is None else ProgressCallback(progress, steps)
     resuming = {"checkpoint_dir": checkpoint_dir, "resume": checkpoint_dir is not None}
     if method.offline:

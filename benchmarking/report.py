@@ -53,12 +53,6 @@ def load_results(results_dir: str | Path) -> list[dict]:
     return records
 
 
-def column(spec: dict) -> str:
-    """A run's table column: its method, with its FutureDD config overrides as in its run id (``dd[unet_dim=64]``),
-    so runs of one method under two configurations never share a cell."""
-    return spec["method"] + (f"[{spec['config']}]" if spec.get("config") else "")
-
-
 def column_method(col: str) -> str:
     """The method of a column (``dd`` for ``dd[unet_dim=64]``)."""
     return col.partition("[")[0]
@@ -72,15 +66,16 @@ def column_label(col: str) -> str:
 
 def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[str, str], list[float]]]:
     """Rows (datasets, by task then the paper's kind order), columns (methods in ``METHODS`` order, each one's
-    plain runs before its config overrides'; see ``column``) and each cell's per-seed scores."""
+    plain runs before its config overrides'; see ``RunSpec.column``) and each cell's per-seed scores."""
     cells: dict[tuple[str, str], list[float]] = defaultdict(list)
     row_keys: dict[str, tuple] = {}
     for record in records:
         spec = record["spec"]
-        row = RunSpec(**spec).row
+        run = RunSpec(**spec)
+        row = run.row
         row_keys[row] = (spec["task"], KIND_ORDER.get(spec["kind"], len(KIND_ORDER)), spec["kind"],
                          spec.get("dataset_version", 0), spec["mask"])
-        cells[(row, column(spec))].append(record["scores"]["mean_normalized"])
+        cells[(row, run.column)].append(record["scores"]["mean_normalized"])
     order = list(METHODS)
     methods = sorted({col for _, col in cells}, key=lambda col: (order.index(column_method(col)), col))
     return sorted(row_keys, key=row_keys.get), methods, cells

@@ -120,9 +120,14 @@ class RunSpec:
         return parse_overrides(self.config)
 
     @property
+    def column(self) -> str:
+        """The method with its config overrides, ``dd[unet_dim=64]``: the run id's middle and the table's column,
+        so runs of one method under two configurations never share a cell."""
+        return f"{self.method}[{self.config}]" if self.config else self.method
+
+    @property
     def run_id(self) -> str:
-        method = f"{self.method}[{self.config}]" if self.config else self.method
-        return f"{self.dataset}-{_path_safe(self.mask)}/{method}/seed{self.seed}"
+        return f"{self.dataset}-{_path_safe(self.mask)}/{self.column}/seed{self.seed}"
 
     @property
     def episode_seed(self) -> int:
