@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
+from multiprocessing.managers import SyncManager
 from pathlib import Path
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -219,10 +220,18 @@ def _exit_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
+def watched_manager(context) -> SyncManager:
+    """A started manager (the progress queue's server process) that, as the pool's workers do, exits with this
+    process: ``context.Manager()``'s would outlive a killed sweep."""
+    manager = SyncManager(ctx=context)
+    manager.start(_exit_with_parent, (os.getpid(),))
+    return manager
+
+
 def _run_locally(jobs, workers, torch_threads, ray_address, display, outcome):
     context = mp.get_context("spawn")  # fresh interpreters: no forked torch or MuJoCo state
-    with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context, initializer=_exit_with_parent,
-                                                           initargs=(os.getpid(),)) as pool:
+    with watched_manager(context) as manager, ProcessPoolExecutor(
+            workers, mp_context=context, initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
         q = manager.Queue()
         pending = {pool.submit(_run_safely, q=q, **job) for job in jobs}
         while pending:

@@ -72,6 +72,9 @@ class FutureDDConfig:
     diffusion_steps: int = 20
     unet_dim: int = 32
     unet_mults: tuple[int, ...] = (1, 2, 4)
+    # Beyond the paper (off in its preset): the U-Net's up path also takes the first stage's full-resolution
+    # features, which Diffuser's drops (TemporalUnet), so that a narrow U-Net need not carry eps through its bottleneck.
+    unet_full_skip: bool = False
     condition_dropout: float = 0.25
     guidance_weight: float = 1.2
     # In units of returns_scale. None: the highest return-to-go in the training data (set by learn). Decision

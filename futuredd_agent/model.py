@@ -43,7 +43,7 @@ class FutureDDModel(nn.Module):
                                config.prior_hidden, log_std_range, config.prior_layers)
             if config.select_samples:
                 self.return_head = ReturnHead(obs_dim, config.latent_dim, config.value_hidden)
-        self.unet = TemporalUnet(self.state_dim, config.unet_dim, config.unet_mults)
+        self.unet = TemporalUnet(self.state_dim, config.unet_dim, config.unet_mults, config.unet_full_skip)
         self.inverse = InverseDynamics(self.state_dim if config.inverse_latent else obs_dim, action_dim,
                                        config.inverse_hidden, config.inverse_history * (obs_dim + 1))
         self.diffusion = GaussianDiffusion(config.diffusion_steps)

@@ -365,6 +365,24 @@ def test_a_diffusion_result_of_an_older_preset_is_not_taken_as_finished(tmp_path
         finished(spec, tmp_path)
 
 
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _exits_after_its_parent_is_killed(parent: subprocess.Popen, pid: int) -> bool:
+    time.sleep(1.5)
+    assert _alive(pid)  # the watch leaves a worker alone while its sweep lives
+    parent.kill()
+    parent.wait(timeout=30)
+    deadline = time.monotonic() + 15
+    while _alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return not _alive(pid)
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
 def test_a_sweep_worker_exits_when_its_sweep_is_killed():
     """kill -9 on a sweep must not leave its pool workers training on and writing results later."""
@@ -376,18 +394,15 @@ def test_a_sweep_worker_exits_when_its_sweep_is_killed():
                               stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT)
     worker = int(parent.stdout.readline())
     assert parent.stdout.readline().strip() == "watching"  # the child shares the parent's stdout
+    assert _exits_after_its_parent_is_killed(parent, worker)
 
-    def alive():
-        try:
-            return Path(f"/proc/{worker}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-        except FileNotFoundError:
-            return False
 
-    time.sleep(1.5)
-    assert alive()  # the watch leaves a worker alone while its sweep lives
-    parent.kill()
-    parent.wait(timeout=30)
-    deadline = time.monotonic() + 15
-    while alive() and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert not alive()
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_the_sweeps_progress_manager_exits_when_its_sweep_is_killed():
+    """The manager's server process was left behind, reparented to init, by every killed sweep."""
+    script = ("import multiprocessing as mp, time; from benchmarking.sweep import watched_manager\n"
+              "if __name__ == '__main__':\n"
+              "    manager = watched_manager(mp.get_context('spawn')); print(manager._process.pid, flush=True)\n"
+              "    time.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+    assert _exits_after_its_parent_is_killed(parent, int(parent.stdout.readline()))

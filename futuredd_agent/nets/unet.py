@@ -70,10 +70,16 @@ class ResidualTemporalBlock(nn.Module):
 
 
 class TemporalUnet(nn.Module):
-    """eps(x_k, k, R): x is (batch, horizon, channels)."""
+    """eps(x_k, k, R): x is (batch, horizon, channels).
 
-    def __init__(self, channels: int, dim: int = 32, mults: tuple[int, ...] = (1, 2, 4)):
+    Diffuser's up path concatenates every stage's features but the first's, so all it outputs at full resolution
+    has passed the down-sampled stages. ``full_skip`` concatenates those too, before the final block: at high noise
+    eps is nearly x_k itself, white over the horizon, and a narrow U-Net cannot carry it through the bottleneck.
+    """
+
+    def __init__(self, channels: int, dim: int = 32, mults: tuple[int, ...] = (1, 2, 4), full_skip: bool = False):
         super().__init__()
+        self.full_skip = full_skip
         widths = [channels, *(dim * m for m in mults)]
         stages = list(zip(widths[:-1], widths[1:], strict=True))
         embed_dim = 2 * dim
@@ -100,7 +106,7 @@ class TemporalUnet(nn.Module):
                 ResidualTemporalBlock(w_in, w_in, embed_dim),
                 nn.ConvTranspose1d(w_in, w_in, 4, stride=2, padding=1),
             ]))
-        self.final = nn.Sequential(Conv1dBlock(dim, dim), nn.Conv1d(dim, channels, 1))
+        self.final = nn.Sequential(Conv1dBlock(2 * dim if full_skip else dim, dim), nn.Conv1d(dim, channels, 1))
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, returns: torch.Tensor,
                 use_returns: torch.Tensor) -> torch.Tensor:
@@ -117,4 +123,6 @@ class TemporalUnet(nn.Module):
         for first, second, up in self.ups:
             h = torch.cat([h, skips.pop()], dim=1)
             h = up(second(first(h, embedding), embedding))
+        if self.full_skip:
+            h = torch.cat([h, skips.pop()], dim=1)
         return self.final(h).transpose(1, 2)
