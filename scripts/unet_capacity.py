@@ -34,18 +34,19 @@ def channel_errors(channels: int, width: int, full_skip: bool, *, steps: int, se
     torch.manual_seed(seed)
     net = TemporalUnet(channels, width, config.unet_mults, full_skip=full_skip)
     optimizer = torch.optim.Adam(net.parameters(), lr=learning_rate or config.learning_rate)
-    k = torch.full((batch,), config.diffusion_steps - 1)
-    returns, use_returns = torch.zeros(batch, 1), torch.ones(batch)
+    last_step = config.diffusion_steps - 1
+
+    def channel_mse(rows: int) -> torch.Tensor:
+        x = torch.randn(rows, horizon, channels)
+        eps = net(x, torch.full((rows,), last_step), torch.zeros(rows, 1), torch.ones(rows))
+        return ((eps - x) ** 2).mean((0, 1))
+
     for _ in range(steps):
-        x = torch.randn(batch, horizon, channels)
-        loss = ((net(x, k, returns, use_returns) - x) ** 2).mean()
         optimizer.zero_grad()
-        loss.backward()
+        channel_mse(batch).mean().backward()
         optimizer.step()
     with torch.no_grad():
-        x = torch.randn(1024, horizon, channels)
-        k = torch.full((1024,), config.diffusion_steps - 1)
-        return ((net(x, k, torch.zeros(1024, 1), torch.ones(1024)) - x) ** 2).mean((0, 1)).numpy()
+        return channel_mse(1024).numpy()
 
 
 def run_name(channels: int, width: int, full_skip: bool, seed: int, steps: int) -> str:
