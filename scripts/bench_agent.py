@@ -2,6 +2,7 @@
 
     python scripts/bench_agent.py                      # both presets
     python scripts/bench_agent.py --presets cpu --out runs/bench/agent.json
+    python scripts/bench_agent.py --presets cpu --config unet_full_skip=true --out runs/bench/skip.json
 
 - **Training:** steps/s of FutureDD and of Decision Diffuser (the same model with
   d_z = 0), timed in alternating rounds so that both meet the same machine load,
@@ -31,6 +32,7 @@ import numpy as np
 import torch
 
 from futuredd_agent import FutureDD, make_config
+from futuredd_agent.config import parse_overrides
 from futuredd_agent.data import WindowSampler
 
 SAMPLERS = (("ddpm", None), ("ddim", 10), ("ddim", 5), ("warm", 5), ("warm", 3), ("warm", 2))
@@ -49,10 +51,10 @@ def _timed(fn, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-def _agents(preset: str, batch_size: int | None, obs_dim: int = 9, act_dim: int = 3):
+def _agents(preset: str, batch_size: int | None, overrides: dict | None = None, obs_dim: int = 9, act_dim: int = 3):
     observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64)
     action_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
-    overrides = {} if batch_size is None else {"batch_size": batch_size}
+    overrides = dict(overrides or {}, **({} if batch_size is None else {"batch_size": batch_size}))
     agents = {variant: FutureDD(observation_space, action_space, config=preset, variant=variant, seed=0, **overrides)
               for variant in ("futuredd", "dd")}
     episodes = random_episodes(8, 3 * agents["dd"].config.horizon, obs_dim, act_dim)
@@ -111,9 +113,10 @@ def bench_planning(agent: FutureDD, repeats: int, obs_dim: int = 9) -> list[dict
 
 
 def run_preset(preset: str, batch_size: int | None, train_steps: int, rounds: int, latency_repeats: int,
-               planning: bool = True) -> dict:
-    agents, episodes = _agents(preset, batch_size)
-    result = {"preset": preset, "batch_size": agents["dd"].config.batch_size, "horizon": agents["dd"].config.horizon}
+               planning: bool = True, overrides: dict | None = None) -> dict:
+    agents, episodes = _agents(preset, batch_size, overrides)
+    result = {"preset": preset, "overrides": dict(overrides or {}), "batch_size": agents["dd"].config.batch_size,
+              "horizon": agents["dd"].config.horizon}
     result.update(bench_training(agents, episodes, train_steps, rounds))
     result["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     # The per-row reference holds B*H sequences of 2L tokens: at the paper's size (32 x 100 x 40 tokens, 512 wide)
@@ -125,8 +128,14 @@ def run_preset(preset: str, batch_size: int | None, train_steps: int, rounds: in
     return result
 
 
+def _label(result: dict) -> str:
+    """The preset with its overrides, ``cpu[unet_full_skip=True]``, as the tables name it."""
+    overrides = result.get("overrides") or {}
+    return result["preset"] + (f"[{','.join(f'{k}={v}' for k, v in overrides.items())}]" if overrides else "")
+
+
 def _print(result: dict) -> None:
-    print(f"\n{result['preset']} preset (batch {result['batch_size']}, H={result['horizon']}): training "
+    print(f"\n{_label(result)} preset (batch {result['batch_size']}, H={result['horizon']}): training "
           f"FutureDD {result['futuredd_steps_per_s']:.2f} steps/s, DD {result['dd_steps_per_s']:.2f}, "
           f"ratio {result['futuredd_over_dd']:.2f}; encoder (batch {result['encoder_batch']}) banded "
           f"{result['encoder_banded_ms']:.1f} ms, per-row "
@@ -146,14 +155,14 @@ def markdown(results: list[dict]) -> str:
     lines = ["| preset | batch, H | FutureDD steps/s | DD steps/s | FutureDD / DD | encoder fwd+bwd: banded / per-row "
              "(batch) | peak memory |", "|---|---|---|---|---|---|---|"]
     for r in results:
-        lines.append(f"| {r['preset']} | {r['batch_size']}, {r['horizon']} | {r['futuredd_steps_per_s']:.2f} | "
+        lines.append(f"| {_label(r)} | {r['batch_size']}, {r['horizon']} | {r['futuredd_steps_per_s']:.2f} | "
                      f"{r['dd_steps_per_s']:.2f} | **{r['futuredd_over_dd']:.2f}** | {r['encoder_banded_ms']:.0f} / "
                      f"{r['encoder_per_row_ms']:.0f} ms ({r['encoder_batch']}): "
                      f"{r['encoder_per_row_over_banded']:.1f}x | {r['peak_rss_gib']:.1f} GiB |")
     for r in results:
         if not r["planning"]:
             continue
-        lines += ["", f"| {r['preset']} preset | sampler | steps | ms per predict, 1 env | env-actions/s, 10 envs | "
+        lines += ["", f"| {_label(r)} preset | sampler | steps | ms per predict, 1 env | env-actions/s, 10 envs | "
                   "vs DDPM, 10 envs |", "|---|---|---|---|---|---|"]
         for variant, rows in r["planning"].items():
             by = {(x["sampler"], x["denoising_steps"], x["n_envs"]): x for x in rows}
@@ -177,24 +186,30 @@ def main(argv=None) -> None:
                         help="training batch for the paper preset (default: its own, 32)")
     parser.add_argument("--paper-planning", action="store_true",
                         help="also time the paper preset's planning (a DDPM action for 10 envs takes minutes here)")
+    parser.add_argument("--config", default="", metavar="KEY=VALUE,...",
+                        help="FutureDD config overrides of every timed agent, on top of each preset, e.g. "
+                             "unet_full_skip=true: run once with and once without to time a field's cost")
     parser.add_argument("--out", default="runs/bench/agent.json")
     parser.add_argument("--markdown", default=None, metavar="JSON", help="only print the tables of a saved run")
     args = parser.parse_args(argv)
     if args.markdown:
         print(markdown(json.loads(Path(args.markdown).read_text())["results"]))
         return
+    overrides = parse_overrides(args.config)
+    for preset in args.presets:
+        make_config(preset, **overrides)  # an unknown field or a bad value fails before minutes of timing
     torch.set_num_threads(args.threads)
     results = []
     for preset in args.presets:
         cheap = preset == "cpu"
         results.append(run_preset(preset, None if cheap else args.paper_batch, train_steps=10 if cheap else 1,
                                   rounds=3 if cheap else 2, latency_repeats=5 if cheap else 1,
-                                  planning=cheap or args.paper_planning))
+                                  planning=cheap or args.paper_planning, overrides=overrides))
         _print(results[-1])
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"machine": platform.processor() or platform.machine(), "threads": args.threads,
-            "torch": torch.__version__, "configs": {p: make_config(p).to_dict() for p in args.presets}}
+            "torch": torch.__version__, "configs": {p: make_config(p, **overrides).to_dict() for p in args.presets}}
     out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
     print("\n" + markdown(results))
     print(f"\nwrote {out}")

@@ -24,6 +24,7 @@ from futuredd_agent.model import FutureDDModel, first_row_on_padding
 from futuredd_agent.nets.future import gaussian_kl
 
 UNET_CAPACITY = load_script("scripts/unet_capacity.py")
+BENCH_AGENT = load_script("scripts/bench_agent.py")
 
 
 
@@ -382,3 +383,18 @@ def test_the_full_skip_is_off_in_the_paper_preset_and_saved_with_the_config():
     assert model.unet.full_skip
     x = torch.zeros(2, config.horizon, model.state_dim)
     assert model.unet(x, torch.tensor([0, 1]), torch.zeros(2, 1), torch.ones(2)).shape == x.shape
+
+
+def test_the_speed_benchmark_times_agents_with_its_config_overrides(tmp_path):
+    """`bench_agent.py --config` is how a field's speed cost is measured: both timed agents carry it."""
+    skip, _ = BENCH_AGENT._agents("cpu", None, {"unet_full_skip": True})
+    plain, _ = BENCH_AGENT._agents("cpu", None)
+    assert all(agent.config.unet_full_skip for agent in skip.values())
+    assert not any(agent.config.unet_full_skip for agent in plain.values())
+    weights = {name: sum(p.numel() for p in agents["dd"].model.parameters())
+               for name, agents in (("skip", skip), ("plain", plain))}
+    assert weights["skip"] > weights["plain"]
+    assert BENCH_AGENT._label({"preset": "cpu", "overrides": {"unet_full_skip": True}}) == "cpu[unet_full_skip=True]"
+    with pytest.raises(ValueError, match="unknown FutureDD config keys"):  # before any timing
+        BENCH_AGENT.main(["--presets", "cpu", "--config", "unet_fullskip=true", "--out", str(tmp_path / "b.json")])
+    assert not (tmp_path / "b.json").exists()
