@@ -222,7 +222,8 @@ def render_results(out: str | Path) -> str:
     mixed = mixed_datasets(records)
     if mixed:  # said in the table, where a reader of the numbers sees it
         parts.append("**Warning: runs of these rows trained on different data** (their datasets' fingerprints "
-                     "differ; collected again on other software?): " + "; ".join(
+                     "differ; collected again on other software, or on a CPU of another SIMD level, the runs' "
+                     "`machine.cpu_capability`?): " + "; ".join(
                          f"{row}: {', '.join(d[:12] for d in digests)}" for row, digests in mixed.items()))
     with contextlib.suppress(ValueError):  # no DD on F yet: no gap to show
         parts.append(pomdp_gap_table(records))

@@ -326,8 +326,13 @@ RECORDED_PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "stable-baselines3
 
 
 def machine(torch_threads: int) -> dict[str, Any]:
+    """Where a run ran. ``cpu_capability`` (torch's SIMD level, AVX2 or AVX512) is there because the same packages
+    collect different datasets on the two: their floats round differently, and the episodes diverge."""
+    import torch
+
     return {"host": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
-            "cpu_count": os.cpu_count(), "torch_threads": torch_threads, "packages": package_versions()}
+            "cpu_count": os.cpu_count(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch_threads": torch_threads, "packages": package_versions()}
 
 
 def package_versions() -> dict[str, str | None]:

@@ -40,6 +40,7 @@ def test_sweep_writes_one_json_per_run_skips_them_on_rerun_and_renders(tiny_hopp
     other = json.loads(specs[1].result_path(tmp_path).read_text())
     assert len(record["dataset"]["sha256"]) == 64 and other["dataset"]["sha256"] == record["dataset"]["sha256"]
     assert record["machine"]["packages"]["torch"] == torch.__version__
+    assert record["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert not mixed_datasets(load_results(tmp_path))
     mtime = specs[0].result_path(tmp_path).stat().st_mtime_ns
 
