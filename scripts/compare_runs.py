@@ -6,8 +6,9 @@ A cell is a dataset row and a method; the runs of folder B are set against folde
 method and steps, whatever config overrides either has (so ``results/figure2``'s DD, with none, meets
 ``obs_normalization=cdf``'s DD), on the seeds both have: the benchmark's episode seeds follow the run's seed, so
 both sides play the same episodes. Each row gives both sides' mean ± std over those seeds, B − A, and the
-one-sided Welch t-test p-values of B above A and of B below A. Cells that B lacks, or that share fewer than
-``--min-seeds`` seeds, are left out.
+one-sided Welch t-test p-values of B above A and of B below A, and the seeds whose two runs trained on
+different data (their recorded dataset fingerprints differ: collected on another machine). Cells that B lacks, or
+that share fewer than ``--min-seeds`` seeds, are left out.
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ from pomdp_envs.cli import HelpFormatter
 Key = tuple[str, int, str, int, str, int]
 
 
-def seed_scores(results: Path) -> dict[Key, dict[str, dict[int, float]]]:
-    """Per cell, per config override string, each seed's mean normalized score; two runs of one cell, config
-    and seed (a folder holding copies) are an error."""
-    cells: dict[Key, dict[str, dict[int, float]]] = defaultdict(lambda: defaultdict(dict))
+def seed_scores(results: Path) -> dict[Key, dict[str, dict[int, tuple[float, str | None]]]]:
+    """Per cell, per config override string, each seed's mean normalized score and dataset fingerprint (None
+    where the run predates it); two runs of one cell, config and seed (a folder holding copies) are an error."""
+    cells: dict[Key, dict[str, dict[int, tuple[float, str | None]]]] = defaultdict(lambda: defaultdict(dict))
     for record in load_results(results):
         spec = RunSpec(**record["spec"])
         key = (spec.task, KIND_ORDER.get(spec.kind, len(KIND_ORDER)), spec.row, list(METHODS).index(spec.method),
@@ -40,7 +41,8 @@ def seed_scores(results: Path) -> dict[Key, dict[str, dict[int, float]]]:
         by_seed = cells[key][spec.config]
         if spec.seed in by_seed:
             raise ValueError(f"{results} holds two runs of {spec.run_id}")
-        by_seed[spec.seed] = float(record["scores"]["mean_normalized"])
+        by_seed[spec.seed] = (float(record["scores"]["mean_normalized"]),
+                              (record.get("dataset") or {}).get("sha256"))
     return cells
 
 
@@ -54,9 +56,11 @@ def comparisons(a: Path, b: Path, min_seeds: int = 2) -> list[dict]:
                 seeds = sorted(set(seeds_a) & set(seeds_b))
                 if len(seeds) < min_seeds or (config_a == config_b and a.resolve() == b.resolve()):
                     continue
-                va, vb = [seeds_a[s] for s in seeds], [seeds_b[s] for s in seeds]
+                va, vb = [seeds_a[s][0] for s in seeds], [seeds_b[s][0] for s in seeds]
+                other_data = [s for s in seeds if None not in (seeds_a[s][1], seeds_b[s][1])
+                              and seeds_a[s][1] != seeds_b[s][1]]
                 rows.append({"row": key[2], "method": key[4], "steps": key[5], "config_a": config_a,
-                             "config_b": config_b, "seeds": seeds, "a": va, "b": vb,
+                             "config_b": config_b, "seeds": seeds, "a": va, "b": vb, "other_data": other_data,
                              "diff": float(np.mean(vb) - np.mean(va)),
                              "p_b_above": welch_p(vb, va, "greater"), "p_b_below": welch_p(vb, va, "less")})
     return rows
@@ -65,17 +69,19 @@ def comparisons(a: Path, b: Path, min_seeds: int = 2) -> list[dict]:
 def markdown(rows: list[dict], a: Path, b: Path) -> str:
     if not rows:
         raise ValueError(f"{b} and {a} share no cell with enough common seeds")
-    lines = [f"| dataset | method | A: {a} | B: {b} | B − A | p (B above A) | p (B below A) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [f"| dataset | method | A: {a} | B: {b} | B − A | p (B above A) | p (B below A) | seeds on other data |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         label = METHODS[r["method"]].label
         side_a = format_cell(r["a"], count=True) + (f" [{r['config_a']}]" if r["config_a"] else "")
         side_b = format_cell(r["b"], count=True) + (f" [{r['config_b']}]" if r["config_b"] else "")
         p_above, p_below = (format_p(p) for p in (r["p_b_above"], r["p_b_below"]))
         lines.append(f"| {r['row']} | {label} ({r['steps']} steps) | {side_a} | {side_b} | {r['diff']:+.1f} | "
-                     f"{p_above} | {p_below} |")
+                     f"{p_above} | {p_below} | {', '.join(map(str, r['other_data'])) or 'none'} |")
     lines += ["", "Normalized score (D4RL, x100): mean ± std (ddof=1) over the seeds both folders ran (n), each "
-              "seed's mean over its evaluation episodes; p: one-sided Welch t-tests."]
+              "seed's mean over its evaluation episodes; p: one-sided Welch t-tests; seeds on other data: those whose "
+              "two runs' datasets differ (`dataset.sha256`), as where the datasets were collected again on another "
+              "machine."]
     return "\n".join(lines)
 
 

@@ -11,13 +11,16 @@ from benchmarking.runs import RunSpec
 compare = load_script("scripts/compare_runs.py")
 
 
-def write_runs(folder, method, scores, config="", kind="medium-expert"):
-    """One result JSON per seed (the benchmark's layout, the fields the comparison reads)."""
+def write_runs(folder, method, scores, config="", kind="medium-expert", sha256=None):
+    """One result JSON per seed (the benchmark's layout, the fields the comparison reads); ``sha256``: the dataset
+    fingerprint of every seed's run, or a dict of them by seed."""
     for seed, score in scores.items():
         spec = RunSpec(method, "Hopper", kind, "D2", seed, 100, 10, config=config)
         path = spec.result_path(folder)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"spec": dataclasses.asdict(spec), "scores": {"mean_normalized": score}}))
+        digest = sha256.get(seed) if isinstance(sha256, dict) else sha256
+        record = {"spec": dataclasses.asdict(spec), "scores": {"mean_normalized": score}}
+        path.write_text(json.dumps(record | ({"dataset": {"sha256": digest}} if digest else {})))
 
 
 def test_cells_meet_across_configs_on_their_common_seeds_and_the_tests_point_both_ways(tmp_path):
@@ -32,6 +35,16 @@ def test_cells_meet_across_configs_on_their_common_seeds_and_the_tests_point_bot
     assert row["p_b_above"] < 0.01 and row["p_b_below"] > 0.99
     table = compare.markdown([row], a, b)
     assert "| +10.0 |" in table and "[obs_normalization=cdf]" in table
+    assert row["other_data"] == [] and table.splitlines()[2].endswith("| none |")
+
+
+def test_seeds_whose_two_runs_trained_on_different_data_are_named(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_runs(a, "dd", {0: 10.0, 1: 11.0, 2: 12.0}, sha256={0: "old", 1: "new"})  # seed 2 predates the hash
+    write_runs(b, "dd", {0: 20.0, 1: 21.0, 2: 22.0}, config="unet_full_skip=true", sha256="new")
+    [row] = compare.comparisons(a, b)
+    assert row["other_data"] == [0]
+    assert compare.markdown([row], a, b).splitlines()[2].endswith("| 0 |")
 
 
 def test_too_few_common_seeds_leave_a_cell_out_and_nothing_left_is_an_error(tmp_path):
