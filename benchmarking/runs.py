@@ -326,8 +326,8 @@ RECORDED_PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "stable-baselines3
 
 
 def machine(torch_threads: int) -> dict[str, Any]:
-    """Where a run ran. ``cpu_capability`` (torch's SIMD level, AVX2 or AVX512) is there because the same packages
-    collect different datasets on the two: their floats round differently, and the episodes diverge."""
+    """Where a run ran. ``cpu_capability`` (torch's SIMD level, AVX2 or AVX512) is recorded because an AVX2 machine
+    collected other datasets than earlier machines from the same packages; the cause is not yet pinned down."""
     import torch
 
     return {"host": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
