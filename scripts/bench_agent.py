@@ -64,15 +64,19 @@ def _agents(preset: str, batch_size: int | None, overrides: dict | None = None, 
 
 
 def bench_training(agents, episodes, steps_per_round: int, rounds: int) -> dict:
-    seconds = dict.fromkeys(agents, 0.0)
+    """Steps/s over all rounds, and each round's own, whose spread says how far load moved the figure."""
+    per_round = {variant: [] for variant in agents}
     for _ in range(rounds):
         for variant, agent in agents.items():
             start = time.perf_counter()
             agent.learn(episodes, total_steps=agent.num_timesteps + steps_per_round, progress_bar=False)
-            seconds[variant] += time.perf_counter() - start
-    rates = {variant: steps_per_round * rounds / s for variant, s in seconds.items()}
+            per_round[variant].append(time.perf_counter() - start)
+    rates = {variant: steps_per_round * rounds / sum(s) for variant, s in per_round.items()}
     return {"futuredd_steps_per_s": rates["futuredd"], "dd_steps_per_s": rates["dd"],
-            "futuredd_over_dd": rates["futuredd"] / rates["dd"]}
+            "futuredd_over_dd": rates["futuredd"] / rates["dd"], "training_rounds": rounds,
+            "steps_per_round": steps_per_round,
+            "round_ratios": [dd_s / futuredd_s
+                             for dd_s, futuredd_s in zip(per_round["dd"], per_round["futuredd"], strict=True)]}
 
 
 def bench_encoder(agent: FutureDD, episodes, repeats: int, batch_size: int) -> dict:
@@ -134,10 +138,17 @@ def _label(result: dict) -> str:
     return result["preset"] + (f"[{','.join(f'{k}={v}' for k, v in overrides.items())}]" if overrides else "")
 
 
+def _ratio_range(result: dict) -> str:
+    ratios = result.get("round_ratios") or []
+    return f" (rounds {min(ratios):.2f}-{max(ratios):.2f}, {len(ratios)} x {result['steps_per_round']} steps)" \
+        if len(ratios) > 1 else ""
+
+
 def _print(result: dict) -> None:
     print(f"\n{_label(result)} preset (batch {result['batch_size']}, H={result['horizon']}): training "
           f"FutureDD {result['futuredd_steps_per_s']:.2f} steps/s, DD {result['dd_steps_per_s']:.2f}, "
-          f"ratio {result['futuredd_over_dd']:.2f}; encoder (batch {result['encoder_batch']}) banded "
+          f"ratio {result['futuredd_over_dd']:.2f}{_ratio_range(result)}; "
+          f"encoder (batch {result['encoder_batch']}) banded "
           f"{result['encoder_banded_ms']:.1f} ms, per-row "
           f"{result['encoder_per_row_ms']:.1f} ms ({result['encoder_per_row_over_banded']:.1f}x); peak memory "
           f"{result['peak_rss_gib']:.1f} GiB")
@@ -189,12 +200,17 @@ def main(argv=None) -> None:
     parser.add_argument("--config", default="", metavar="KEY=VALUE,...",
                         help="FutureDD config overrides of every timed agent, on top of each preset, e.g. "
                              "unet_full_skip=true: run once with and once without to time a field's cost")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="cpu preset: alternating training rounds (more separate a small cost from load noise)")
+    parser.add_argument("--steps-per-round", type=int, default=10, help="cpu preset: gradient steps per round")
     parser.add_argument("--out", default="runs/bench/agent.json")
     parser.add_argument("--markdown", default=None, metavar="JSON", help="only print the tables of a saved run")
     args = parser.parse_args(argv)
     if args.markdown:
         print(markdown(json.loads(Path(args.markdown).read_text())["results"]))
         return
+    if args.rounds < 1 or args.steps_per_round < 1:
+        parser.error(f"--rounds and --steps-per-round must be >= 1, got {args.rounds} and {args.steps_per_round}")
     overrides = parse_overrides(args.config)
     for preset in args.presets:
         make_config(preset, **overrides)  # an unknown field or a bad value fails before minutes of timing
@@ -202,8 +218,9 @@ def main(argv=None) -> None:
     results = []
     for preset in args.presets:
         cheap = preset == "cpu"
-        results.append(run_preset(preset, None if cheap else args.paper_batch, train_steps=10 if cheap else 1,
-                                  rounds=3 if cheap else 2, latency_repeats=5 if cheap else 1,
+        results.append(run_preset(preset, None if cheap else args.paper_batch,
+                                  train_steps=args.steps_per_round if cheap else 1,
+                                  rounds=args.rounds if cheap else 2, latency_repeats=5 if cheap else 1,
                                   planning=cheap or args.paper_planning, overrides=overrides))
         _print(results[-1])
     out = Path(args.out)

@@ -398,3 +398,16 @@ def test_the_speed_benchmark_times_agents_with_its_config_overrides(tmp_path):
     with pytest.raises(ValueError, match="unknown FutureDD config keys"):  # before any timing
         BENCH_AGENT.main(["--presets", "cpu", "--config", "unet_fullskip=true", "--out", str(tmp_path / "b.json")])
     assert not (tmp_path / "b.json").exists()
+
+
+def test_the_speed_benchmark_records_each_training_round_so_load_noise_is_visible(tmp_path):
+    """`--rounds`: the overall ratio is a time-weighted mean of the rounds' own, so it lies within their range."""
+    agents, episodes = BENCH_AGENT._agents("cpu", None)
+    result = BENCH_AGENT.bench_training(agents, episodes, steps_per_round=1, rounds=3)
+    assert (result["training_rounds"], result["steps_per_round"], len(result["round_ratios"])) == (3, 1, 3)
+    assert all(r > 0 for r in result["round_ratios"])
+    assert min(result["round_ratios"]) - 1e-9 <= result["futuredd_over_dd"] <= max(result["round_ratios"]) + 1e-9
+    assert "rounds" in BENCH_AGENT._ratio_range({**result, "futuredd_over_dd": 1.0})
+    with pytest.raises(SystemExit):
+        BENCH_AGENT.main(["--presets", "cpu", "--rounds", "0", "--out", str(tmp_path / "b.json")])
+    assert not (tmp_path / "b.json").exists()
