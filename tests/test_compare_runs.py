@@ -71,3 +71,30 @@ def test_the_table_is_written_where_asked(tmp_path, capsys):
     write_runs(b, "futuredd", {0: 3.0, 1: 4.0})
     assert compare.main([str(a), str(b), "--out", str(tmp_path / "t.md")]) == 0
     assert (tmp_path / "t.md").read_text().strip() == capsys.readouterr().out.strip()
+
+
+def test_two_methods_meet_within_one_folder_on_the_chosen_seeds(tmp_path):
+    write_runs(tmp_path, "dd", {0: 0.0, 1: 19.0, 2: 20.0, 3: 21.0}, config="unet_full_skip=true")
+    write_runs(tmp_path, "futuredd", {0: 30.0, 1: 15.0, 2: 16.0, 3: 17.0}, config="unet_full_skip=true")
+    write_runs(tmp_path, "bc", {1: 5.0, 2: 6.0})  # not one of the two methods: no row
+    [row] = compare.comparisons(tmp_path, methods=("dd", "futuredd"), seeds=[1, 2, 3])
+    assert (row["method_a"], row["method_b"], row["seeds"]) == ("dd", "futuredd", [1, 2, 3])
+    assert row["diff"] == pytest.approx(-4.0) and row["p_b_below"] < 0.01
+    [all_seeds] = compare.comparisons(tmp_path, methods=("dd", "futuredd"))
+    assert all_seeds["seeds"] == [0, 1, 2, 3] and all_seeds["p_b_below"] > 0.5  # seed 0 turns it round
+    assert "| A: DD, B: FutureDD (100 steps) |" in compare.markdown([row], tmp_path)
+    assert compare.comparisons(tmp_path) == []  # without --methods each method meets only itself
+
+
+def test_seeds_restrict_a_two_folder_comparison_and_bad_arguments_say_what_is_expected(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_runs(a, "dd", {0: 10.0, 1: 11.0, 2: 12.0})
+    write_runs(b, "dd", {0: 20.0, 1: 21.0, 2: 22.0})
+    [row] = compare.comparisons(a, b, seeds=[0, 2, 7])
+    assert row["seeds"] == [0, 2]
+    assert compare.comparisons(a, b, seeds=[1]) == []  # one seed is below --min-seeds
+    with pytest.raises(ValueError, match="unknown methods"):
+        compare.comparisons(a, methods=("dd", "nope"))
+    with pytest.raises(SystemExit):
+        compare.parse_args([str(a)])  # one folder needs --methods
+    assert "--methods to compare two methods" in capsys.readouterr().err
