@@ -200,7 +200,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         batch_size=32, learning_rate=2e-4, ema_decay=0.995, ema_every=10, ema_start=2000,
         ddim_steps=20, checkpoint_every=10_000, target_return=0.9, obs_normalization="cdf",
     ),
-    "cpu": dict(start_padding="first", plan_latent="sample", obs_normalization="cdf"),
+    "cpu": dict(start_padding="first", plan_latent="sample", obs_normalization="cdf", unet_full_skip=True),
 }
 
 #: The paper's three methods, as overrides of a preset.

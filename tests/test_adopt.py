@@ -12,6 +12,13 @@ from benchmarking.runs import RunSpec, finished
 from futuredd_agent.config import PRESETS, make_config
 
 script = load_script("scripts/adopt_runs.py")
+#: The preset change the tests make: the full skip turned the other way from today's ``cpu``.
+FLIPPED = not make_config("cpu").unet_full_skip
+CHANGE = f"unet_full_skip={json.dumps(FLIPPED)}"
+
+
+def change_the_preset(monkeypatch):
+    monkeypatch.setitem(PRESETS, "cpu", {**PRESETS["cpu"], "unet_full_skip": FLIPPED})
 
 
 def write_run(folder, method, seed, config="", score=10.0):
@@ -33,7 +40,7 @@ def folders(tmp_path):
     write_run(grid, "futuredd", 0)
     bc, _ = write_run(grid, "bc", 0)
     for seed in (0, 1, 2):
-        write_run(study, "dd", seed, config="unet_full_skip=true", score=20.0 + seed)
+        write_run(study, "dd", seed, config=CHANGE, score=20.0 + seed)
     write_run(study, "futuredd", 0, config="beta=0.5")  # a config the new preset does not give
     return grid, study, old_dd, bc
 
@@ -42,11 +49,11 @@ def test_a_preset_change_retires_the_stale_runs_and_adopts_the_study_runs_it_now
                                                                                           monkeypatch):
     grid, study, old_dd, bc = folders
     assert adopt.drifted(grid) == [] and adopt.adoptions(study, grid) == []  # before the change: nothing to do
-    monkeypatch.setitem(PRESETS, "cpu", {**PRESETS["cpu"], "unet_full_skip": True})
+    change_the_preset(monkeypatch)
     stale = adopt.drifted(grid)
     assert sorted(path.relative_to(grid).as_posix() for path, _ in stale) == [
         "hopper-medium-D2/dd/seed0.json", "hopper-medium-D2/futuredd/seed0.json"]
-    assert all(changed == [("unet_full_skip", False, True)] for _, changed in stale)
+    assert all(changed == [("unet_full_skip", not FLIPPED, FLIPPED)] for _, changed in stale)
     with pytest.raises(ValueError, match="another 'cpu' preset"):
         finished(old_dd, grid)  # what the sweep would say of the stale run
     moved = adopt.retire(grid, tmp_path / "retired")
@@ -60,13 +67,13 @@ def test_a_preset_change_retires_the_stale_runs_and_adopts_the_study_runs_it_now
     record = json.loads(old_dd.result_path(grid).read_text())
     assert record["run_id"] == "hopper-medium-D2/dd/seed0" and record["spec"]["config"] == ""
     assert record["scores"]["mean_normalized"] == 20.0
-    assert record["adopted_from"]["run_id"] == "hopper-medium-D2/dd[unet_full_skip=true]/seed0"
+    assert record["adopted_from"]["run_id"] == f"hopper-medium-D2/dd[{CHANGE}]/seed0"
     assert adopt.adoptions(study, grid) == []  # adopted once; beta=0.5 is no grid run
 
 
 def test_retiring_into_a_folder_that_holds_those_runs_moves_nothing(folders, tmp_path, monkeypatch):
     grid, _, old_dd, _ = folders
-    monkeypatch.setitem(PRESETS, "cpu", {**PRESETS["cpu"], "unet_full_skip": True})
+    change_the_preset(monkeypatch)
     write_run(tmp_path / "retired", "dd", 0)
     with pytest.raises(ValueError, match="already holds"):
         adopt.retire(grid, tmp_path / "retired")
@@ -75,12 +82,12 @@ def test_retiring_into_a_folder_that_holds_those_runs_moves_nothing(folders, tmp
 
 def test_the_script_lists_without_changing_on_a_dry_run_and_then_does_it(folders, tmp_path, monkeypatch, capsys):
     grid, study, old_dd, _ = folders
-    monkeypatch.setitem(PRESETS, "cpu", {**PRESETS["cpu"], "unet_full_skip": True})
+    change_the_preset(monkeypatch)
     args = [str(grid), "--retire-to", str(tmp_path / "retired"), "--adopt", str(study), "--seeds", "0"]
     before = old_dd.result_path(grid).read_text()
     assert script.main(args + ["--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "retire hopper-medium-D2/dd/seed0.json (unet_full_skip: False -> True)" in out
+    assert f"retire hopper-medium-D2/dd/seed0.json (unet_full_skip: {not FLIPPED} -> {FLIPPED})" in out
     assert out.count("adopt ") == 1 and "(20.0)" in out  # seed 0 only, in the place the retire frees
     assert old_dd.result_path(grid).read_text() == before
     assert script.main(args) == 0

@@ -388,7 +388,7 @@ def test_the_full_skip_is_off_in_the_paper_preset_and_saved_with_the_config():
 def test_the_speed_benchmark_times_agents_with_its_config_overrides(tmp_path):
     """`bench_agent.py --config` is how a field's speed cost is measured: both timed agents carry it."""
     skip, _ = BENCH_AGENT._agents("cpu", None, {"unet_full_skip": True})
-    plain, _ = BENCH_AGENT._agents("cpu", None)
+    plain, _ = BENCH_AGENT._agents("cpu", None, {"unet_full_skip": False})
     assert all(agent.config.unet_full_skip for agent in skip.values())
     assert not any(agent.config.unet_full_skip for agent in plain.values())
     weights = {name: sum(p.numel() for p in agents["dd"].model.parameters())
