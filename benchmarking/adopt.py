@@ -78,10 +78,12 @@ def adoptions(study_dir: str | Path, grid_dir: str | Path, seeds: list[int] | No
 
 
 def adopt(study_dir: str | Path, grid_dir: str | Path, seeds: list[int] | None = None) -> list[Path]:
-    """Write ``adoptions``' records into the grid (atomically, one file each); returns their paths."""
-    written = []
-    for _, target, record in adoptions(study_dir, grid_dir, seeds):
-        write_json(target, record)
-        written.append(target)
-    return written
+    """Write ``adoptions``' records into the grid; returns their paths."""
+    return write_adoptions(adoptions(study_dir, grid_dir, seeds))
 
+
+def write_adoptions(found: list[tuple[Path, Path, dict[str, Any]]]) -> list[Path]:
+    """Write each adopted record at its grid path (atomically, one file each); returns the paths."""
+    for _, target, record in found:
+        write_json(target, record)
+    return [target for _, target, _ in found]

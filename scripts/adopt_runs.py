@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from benchmarking.adopt import adopt, adoptions, drifted, retire
+from benchmarking.adopt import adoptions, drifted, retire, write_adoptions
 from pomdp_envs.cli import HelpFormatter
 
 
@@ -50,10 +50,11 @@ def main(argv=None) -> int:
             retire(args.grid, args.retire_to)
     moving = frozenset(path for path, _ in stale) if args.retire_to is not None else frozenset()
     for study in args.adopt:
-        for source, target, record in adoptions(study, args.grid, args.seeds, free=moving):
+        found = adoptions(study, args.grid, args.seeds, free=moving)
+        for source, target, record in found:
             print(f"adopt {source} as {target} ({record['scores']['mean_normalized']:.1f})")
         if not args.dry_run:
-            adopt(study, args.grid, args.seeds)
+            write_adoptions(found)
     return 0
 
 
