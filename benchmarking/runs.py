@@ -191,7 +191,7 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     import torch
 
     from benchmarking.harness import evaluate
-    from benchmarking.methods import model_config, train_method
+    from benchmarking.methods import train_method
     from offline_data.minari_write import minari_root
 
     torch.set_num_threads(torch_threads)
@@ -219,7 +219,20 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
                       max_episode_steps=spec.max_episode_steps, env_kwargs=spec.env_kwargs,
                       progress=lambda d, t: say("evaluate", d, t))
     end = time.perf_counter()
-    record = {
+    record = run_record(spec, model, data, result, clock.wall_times(trained - start, end - trained), commit,
+                        model_dir, torch_threads)
+    write_json(spec.result_path(results_dir), record)
+    shutil.rmtree(checkpoint_dir, ignore_errors=True)
+    clock.path.unlink(missing_ok=True)
+    return record
+
+
+def run_record(spec: RunSpec, model, data, result, wall_time_s: dict[str, Any], commit: str | None = None,
+               model_dir: str | Path | None = None, torch_threads: int = 1) -> dict[str, Any]:
+    """A run's JSON: what ran (spec, config, data, code, machine), its scores and its wall times."""
+    from benchmarking.methods import model_config
+
+    return {
         "run_id": spec.run_id,
         "spec": asdict(spec),
         "method_label": check_method(spec.method).label,
@@ -227,16 +240,12 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
         "dataset": None if data is None else {"id": spec.dataset_id, "episodes": data.num_episodes,
                                               "steps": data.num_steps, "sha256": data.fingerprint()},
         "scores": result.to_dict(),
-        "wall_time_s": clock.wall_times(trained - start, end - trained),
+        "wall_time_s": wall_time_s,
         "git_commit": commit or git_commit(),
         **({"model_dir": str(model_dir)} if model_dir is not None else {}),
         "machine": machine(torch_threads),
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
-    write_json(spec.result_path(results_dir), record)
-    shutil.rmtree(checkpoint_dir, ignore_errors=True)
-    clock.path.unlink(missing_ok=True)
-    return record
 
 
 def clock_path(checkpoint_dir: Path) -> Path:

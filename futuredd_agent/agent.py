@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -30,7 +31,7 @@ from futuredd_agent.checkpoint import (
     versions,
     write_tensors,
 )
-from futuredd_agent.config import SAMPLERS, FutureDDConfig, make_config
+from futuredd_agent.config import PRIOR_FIELDS, SAMPLERS, FutureDDConfig, make_config
 from futuredd_agent.data import (
     OBS_NORMALIZERS,
     CDFNormalizer,
@@ -213,9 +214,62 @@ class FutureDD:
         if progress is not None:
             progress.close()
         if checkpoint_dir is not None:
-            self._save_training_state(checkpoint_dir)
+            self._save_training_state(checkpoint_dir)  # before the refit: a resumed run refits it again, alike
+        if self.config.prior_refit_steps and self.num_timesteps >= total_steps:
+            self.refit_prior(episodes, progress_bar=progress_bar)
         callback.on_training_end()
         self.model.eval()
+        return self
+
+    def refit_prior(self, dataset, steps: int | None = None, mask=None, progress_bar: bool = False,
+                    **prior_overrides) -> FutureDD:
+        """Fit a fresh prior on the frozen planning (EMA) encoder's q(z | future), replacing the prior of both
+        networks: ``steps`` gradient steps of KL(q || p) (default ``prior_refit_steps``), on ``dataset``'s
+        windows (what ``learn`` accepts), seeded by the agent's seed alone.
+
+        ``prior_overrides`` (``PRIOR_FIELDS`` only, e.g. ``prior_history=3``) give the new prior another shape:
+        nothing but the prior reads them, so the trained encoder, U-Net and inverse dynamics stay valid. The
+        optimizer restarts (a further ``learn`` starts its moments afresh)."""
+        cfg = self.config
+        if not cfg.uses_latent:
+            raise ValueError("this agent has no prior to refit (latent_dim=0, Decision Diffuser)")
+        if self.obs_normalizer is None:
+            raise ValueError("the agent is not trained yet: learn() or load() it first")
+        wrong = set(prior_overrides) - set(PRIOR_FIELDS)
+        if wrong:
+            raise ValueError(f"refit_prior changes only the prior's fields {PRIOR_FIELDS}; got {sorted(wrong)}")
+        cfg = replace(cfg, **prior_overrides)
+        steps = cfg.prior_refit_steps if steps is None else int(steps)
+        if steps < 1:
+            raise ValueError(f"refit_prior needs steps >= 1 (or prior_refit_steps); got {steps}")
+        sampler = WindowSampler(self.masked_episodes(dataset, mask), cfg, self.obs_normalizer,
+                                self.action_normalizer)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            prior = self.model.make_prior(cfg).to(self.device)
+        for network in (self.model, self.ema):
+            network.config = cfg
+        self.ema.prior = prior  # trained in place of the EMA's: planning reads the fitted weights themselves
+        optimizer, rng = _adam(prior.parameters(), cfg.learning_rate), np.random.default_rng([self.seed, 1])
+        progress = _progress(progress_bar, steps, 0, "FutureDD.refit_prior")
+        for _ in range(steps):
+            batch = {k: v.to(self.device) for k, v in sampler.sample(cfg.batch_size, rng).items()}
+            with torch.no_grad():
+                mu_q, log_std_q = self.ema.encode(batch)
+            loss, _ = self.ema.prior_kl(batch, mu_q, log_std_q)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(kl=f"{float(loss):.3f}", refresh=False)
+        if progress is not None:
+            progress.close()
+        prior.requires_grad_(False)
+        self.model.prior = copy.deepcopy(prior).requires_grad_(True)
+        self.config = cfg
+        self.optimizer = _adam(self.model.parameters(), cfg.learning_rate)
+        self._ema_pairs = (list(self.ema.parameters()), list(self.model.parameters()))
         return self
 
     @torch.no_grad()
@@ -274,8 +328,12 @@ class FutureDD:
         device = self.device
         with torch.no_grad():
             o = torch.as_tensor(self.obs_normalizer.normalize(obs), device=device)
+            past = None
+            if cfg.prior_history:  # start_padding="first": a running episode's history is full
+                past = torch.as_tensor(history[:, cfg.history - cfg.prior_history:, : o.shape[1]], device=device)
+                past[torch.as_tensor(starts)] = o[torch.as_tensor(starts)][:, None]  # before an episode, its first
             z = self.ema.latent(o, target, _drawer(generators, device),
-                                sample=not deterministic or cfg.plan_latent == "sample")
+                                sample=not deterministic or cfg.plan_latent == "sample", past=past)
             s = torch.cat([o, z], dim=-1).cpu().numpy()
         full = lengths >= cfg.history
         history[full] = np.roll(history[full], -1, axis=1)  # drop the oldest row
@@ -517,12 +575,12 @@ def _drawer(generators: list[torch.Generator], device: torch.device):
     return draw
 
 
-def _progress(enabled: bool, total: int, done: int):
+def _progress(enabled: bool, total: int, done: int, desc: str = "FutureDD.learn"):
     if not enabled:
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, initial=done, desc="FutureDD.learn", unit="step")
+    return tqdm(total=total, initial=done, desc=desc, unit="step")
 
 
 __all__ = ["DecisionDiffuser", "FutureDD", "FutureDDWithoutReturn", "Episodes"]

@@ -51,6 +51,13 @@ class FutureDDConfig:
     prior_history_prob: float = 0.0
     free_bits: float = 0.0  # nats per latent dim: KL(q || N(0, I)) below it is not penalized (against collapse)
     prior_layers: int = 1  # hidden layers of the prior's MLP (the paper's: 1)
+    # k > 0: the prior also reads the k observations before o_t, p(z | o_{t-k..t}, R). The encoder's z holds what
+    # the future says of the state; under a mask o_t alone cannot (velocities), its recent past can. Needs
+    # start_padding="first", so that planning's past is always k rows (the episode's first, repeated, before it).
+    prior_history: int = 0
+    # n > 0: when training ends, a fresh prior is fitted for n steps on the frozen planning (EMA) encoder's q
+    # (as TAP and LDCQ fit theirs on a trained encoder), replacing the jointly trained one, which chased a moving q.
+    prior_refit_steps: int = 0
     # How planning gets z_t from the prior. "mean": its mean when predict is deterministic (DESIGN.md), a sample
     # otherwise. "sample": always a sample, from the episode's seeded noise stream, as the paper's text has it ("the
     # prior future sampled from the prior model") and as training in-paints samples of q: with a broad q, the mean
@@ -150,6 +157,13 @@ class FutureDDConfig:
         if self.uses_latent and self.latent_inpaint == "obs" and (self.select_samples or self.prior_history_prob):
             problems.append("select_samples and prior_history_prob act on in-painted z: they need "
                             "latent_inpaint='full'")
+        if not 0 <= self.prior_history <= self.history or self.prior_refit_steps < 0:
+            problems.append(f"need 0 <= prior_history <= history ({self.history}; planning keeps that many past "
+                            f"observations) and prior_refit_steps >= 0; got {self.prior_history}, "
+                            f"{self.prior_refit_steps}")
+        if self.prior_history and self.start_padding != "first":
+            problems.append("prior_history needs start_padding='first': with 'none' an episode's first steps "
+                            "have fewer past observations than the prior reads")
         if not 0 <= self.inverse_history < self.history:
             problems.append(f"need 0 <= inverse_history < history ({self.history}): planning knows only the "
                             f"history rows' past; got {self.inverse_history}")
@@ -189,6 +203,10 @@ class FutureDDConfig:
         if "unet_mults" in data:
             data["unet_mults"] = tuple(data["unet_mults"])
         return cls(**data)
+
+
+#: The fields that only the prior reads: ``FutureDD.refit_prior`` may fit a trained agent's prior under other values.
+PRIOR_FIELDS = ("prior_condition", "prior_hidden", "prior_layers", "prior_history", "prior_refit_steps")
 
 
 #: ``paper``: Decision Diffuser's released defaults (REFERENCE.md) plus PDT's encoder.

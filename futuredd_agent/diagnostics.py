@@ -42,9 +42,8 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
         n_windows, np.random.default_rng(seed))
     b = batch["obs"].shape[0]
     mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
-    mu_p, log_std_p = model.prior(batch["obs"], batch["row_returns"][..., None])
+    mu_p, log_std_p, real = model.window_prior(batch)  # real rows (not a first row's copies) with their past
     valid = batch["row_valid"]
-    real = valid & ~batch["row_padding"]  # statistics over real rows, not over the copies of a first row
     pair_valid = batch["action_valid"][:, :-1] & valid[:, 1:]
 
     def inverse_mse(z: torch.Tensor) -> float:
@@ -80,7 +79,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     next observation and action (both normalized). A broken planner shows errors far above the inverse dynamics'
     own error on the real next observation (``inverse_on_data_mse``). ``plan_with_encoder_z`` (with in-painted
     z): the same plans with the encoder's mean on the history rows, which has seen the future: what a prior that
-    matched the encoder would give, so its distance to the first pair is the prior gap's cost.
+    matched the encoder would give, so its distance to the first pair is the prior gap's cost. With
+    ``prior_history``, a history row whose past starts before the window takes the window's first row as it.
     ``plan_action_mse_with_true_dim``: the plan's action error with one planned dim of the next row set to the
     data's, per kept dim: the dims whose plan errors cost the actions most drop it most.
     """
@@ -131,8 +131,9 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
 
     planned_z = None
     if cfg.uses_latent:
+        past = obs[:, model.past_index(c)].reshape(b * c, cfg.prior_history, obs_dim) if cfg.prior_history else None
         planned_z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw,
-                                 sample=cfg.plan_latent == "sample").reshape(b, c, -1)
+                                 sample=cfg.plan_latent == "sample", past=past).reshape(b, c, -1)
         planned_z = first_row_on_padding(planned_z, batch["row_padding"][:, :c])  # one z, as predict repeats it
     next_obs_mse, plan_action_mse, x0 = plan_errors(planned_z)
     real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)

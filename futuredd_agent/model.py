@@ -39,8 +39,7 @@ class FutureDDModel(nn.Module):
             self.encoder = FutureEncoder(obs_dim, action_dim, config.latent_dim, config.future_length,
                                          config.encoder_embed, config.encoder_layers, config.encoder_heads,
                                          config.encoder_dropout, log_std_range, config.encoder_token_mlp)
-            self.prior = Prior(obs_dim, config.latent_dim, config.prior_condition == "obs_return",
-                               config.prior_hidden, log_std_range, config.prior_layers)
+            self.prior = self.make_prior(config)
             if config.select_samples:
                 self.return_head = ReturnHead(obs_dim, config.latent_dim, config.value_hidden)
         self.unet = TemporalUnet(self.state_dim, config.unet_dim, config.unet_mults, config.unet_full_skip)
@@ -51,6 +50,45 @@ class FutureDDModel(nn.Module):
         channels = torch.arange(self.state_dim) < (self.state_dim if config.inpaints_latent or not config.uses_latent
                                                    else obs_dim)
         self.register_buffer("inpainted_channels", channels, persistent=False)
+
+    def make_prior(self, config: FutureDDConfig) -> Prior:
+        """A fresh p(z | o_{t-k..t}, R) of ``config``'s shape (k = ``prior_history``)."""
+        return Prior((config.prior_history + 1) * self.obs_dim, config.latent_dim,
+                     config.prior_condition == "obs_return", config.prior_hidden,
+                     (config.log_std_min, config.log_std_max), config.prior_layers)
+
+    def past_index(self, rows: int, device=None) -> torch.Tensor:
+        """(rows, prior_history) window rows t-k .. t-1 of each row t, clamped to row 0."""
+        k = self.config.prior_history
+        return (torch.arange(rows, device=device)[:, None] - torch.arange(k, 0, -1, device=device)).clamp_min(0)
+
+    def prior_input(self, obs: torch.Tensor, past: torch.Tensor | None = None) -> torch.Tensor:
+        """What the prior reads: o_{t-k..t}, flattened oldest first; ``past`` (..., k, obs_dim) the k before o."""
+        if not self.config.prior_history:
+            return obs
+        if past is None or past.shape[-2:] != (self.config.prior_history, self.obs_dim):
+            raise ValueError(f"the prior reads the {self.config.prior_history} observations before o_t "
+                             f"(prior_history): past must be (..., {self.config.prior_history}, {self.obs_dim}); "
+                             f"got {None if past is None else tuple(past.shape)}")
+        return torch.cat([past.flatten(-2), obs], dim=-1)
+
+    def window_prior(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """p(z_t | ...) for every row of the batch's windows, (mu, log_std) each (B, H, latent_dim), and (B, H)
+        which rows' past lies in the window or before the episode (start_padding="first" repeats its first row,
+        as planning does): only those rows train or measure a prior with ``prior_history``."""
+        obs, padding = batch["obs"], batch["row_padding"]
+        h = obs.shape[1]
+        past = obs[:, self.past_index(h, obs.device)] if self.config.prior_history else None
+        mu, log_std = self.prior(self.prior_input(obs, past), batch["row_returns"][..., None])
+        rows = (torch.arange(h, device=obs.device) >= self.config.prior_history) | padding[:, :1]
+        return mu, log_std, rows & batch["row_valid"] & ~padding
+
+    def prior_kl(self, batch, mu_q: torch.Tensor, log_std_q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """KL(q || p) over the rows ``window_prior`` names, with q held fixed (the prior chases the encoder,
+        never the reverse), and the prior's means (B, H, latent_dim)."""
+        mu_p, log_std_p, rows = self.window_prior(batch)
+        kl = gaussian_kl(mu_q.detach(), log_std_q.detach(), mu_p, log_std_p).sum(-1)
+        return masked_mean(kl, rows), mu_p
 
     def known(self, rows: torch.Tensor) -> torch.Tensor:
         """(..., H) bool rows that are history -> (..., H, state_dim) bool entries that are in-painted."""
@@ -109,13 +147,11 @@ class FutureDDModel(nn.Module):
             padding = batch["row_padding"]
             real = row_valid & ~padding
             z = first_row_on_padding(z, padding)
-            mu_p, log_std_p = self.prior(obs, batch["row_returns"][..., None])
             valid = real[..., None].to(obs.dtype)
             kl_per_dim = (gaussian_kl(mu_q, log_std_q) * valid).sum((0, 1)) / valid.sum().clamp_min(1.0)
             logs["kl_standard"] = kl_per_dim.sum()
             kl_penalized = kl_per_dim.clamp_min(cfg.free_bits).sum() if cfg.free_bits else logs["kl_standard"]
-            kl_prior = gaussian_kl(mu_q.detach(), log_std_q.detach(), mu_p, log_std_p).sum(-1)
-            logs["kl_prior"] = masked_mean(kl_prior, real)
+            logs["kl_prior"], mu_p = self.prior_kl(batch, mu_q, log_std_q)
             future_loss = cfg.beta * kl_penalized + logs["kl_prior"]
             z = z.detach() if cfg.detach_latent else z
             if cfg.inpaints_latent and cfg.prior_history_prob:
@@ -149,14 +185,16 @@ class FutureDDModel(nn.Module):
         return total, {name: float(value.detach()) for name, value in logs.items()}
 
     # ---------------------------------------------------------------- inference
-    def latent(self, obs: torch.Tensor, target_return: float, draw: Draw, sample: bool = False) -> torch.Tensor:
+    def latent(self, obs: torch.Tensor, target_return: float, draw: Draw, sample: bool = False,
+               past: torch.Tensor | None = None) -> torch.Tensor:
         """z_t for the current row: the prior's mean, or a sample with ``sample``; with ``select_samples``,
-        the best of N samples by the return head. Zeros where z is not in-painted (latent_inpaint="obs")."""
+        the best of N samples by the return head. Zeros where z is not in-painted (latent_inpaint="obs").
+        ``past`` (n, prior_history, obs_dim): the observations before ``obs``, which a prior_history prior reads."""
         cfg = self.config
         if not cfg.inpaints_latent:
             return obs.new_zeros(obs.shape[0], cfg.latent_dim)
         returns = obs.new_full((obs.shape[0], 1), target_return)
-        mu, log_std = self.prior(obs, returns)
+        mu, log_std = self.prior(self.prior_input(obs, past), returns)
         if cfg.select_samples:
             n, count = obs.shape[0], cfg.select_samples
             samples = mu[:, None] + log_std.exp()[:, None] * draw((n, count, cfg.latent_dim))

@@ -14,6 +14,7 @@ SCRIPTS = [
     ("scripts/diagnose_data.py", [], "--flip-angle", "2.0"),
     ("scripts/compare_runs.py", [], "--min-seeds", "2"),
     ("scripts/adopt_runs.py", [], "--adopt", "[]"),
+    ("scripts/refit_prior.py", [], "--steps", "3000"),
     ("scripts/train_behavior.py", ["train"], "--checkpoint-every", "20000"),
     ("scripts/train_behavior.py", ["merge"], "--out", "runs/behavior"),
     ("pomdp_envs/demo.py", [], "--seed", "0"),

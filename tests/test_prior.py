@@ -1,0 +1,137 @@
+"""The prior beyond the paper: conditioned on the recent past (prior_history), and fitted afresh on a trained,
+frozen encoder (refit_prior, prior_refit_steps)."""
+
+import numpy as np
+import pytest
+import torch
+
+from futuredd_agent import make_config
+from futuredd_agent.config import PRIOR_FIELDS
+from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
+from futuredd_agent.model import FutureDDModel
+from tests.agent_job import TINY, tiny_agent, tiny_episodes
+
+WIDE = {**TINY, "history": 4, "horizon": 8}
+
+
+def test_the_prior_reads_exactly_row_t_and_the_k_rows_before_it():
+    torch.manual_seed(0)
+    k, h = 2, 8
+    model = FutureDDModel(5, 2, make_config("cpu", **WIDE, prior_history=k))
+    batch = {"obs": torch.randn(1, h, 5), "row_returns": torch.rand(1, h), "row_valid": torch.ones(1, h, dtype=bool),
+             "row_padding": torch.zeros(1, h, dtype=bool)}
+    base = model.window_prior(batch)[0]
+    for row in range(h):
+        moved = {**batch, "obs": batch["obs"].clone()}
+        moved["obs"][0, row] += 3.0
+        changed = (model.window_prior(moved)[0] - base).abs().amax(-1)[0] > 1e-6
+        # Rows before row k take row 0 as their past: what their past is when the window starts an episode.
+        reads = [{max(t - lag, 0) for lag in range(k + 1)} for t in range(h)]
+        assert torch.equal(changed, torch.tensor([row in r for r in reads])), row
+
+
+def test_only_rows_whose_past_is_known_train_the_prior():
+    model = FutureDDModel(5, 2, make_config("cpu", **WIDE, prior_history=3))
+    padding = torch.zeros(2, 8, dtype=bool)
+    padding[1, :2] = True  # window 1 starts two rows before its episode: the padding is the first row, repeated
+    valid = torch.ones(2, 8, dtype=bool)
+    valid[0, 7] = False  # past the episode's end
+    batch = {"obs": torch.randn(2, 8, 5), "row_returns": torch.rand(2, 8), "row_valid": valid, "row_padding": padding}
+    rows = model.window_prior(batch)[2]
+    assert rows[0].tolist() == [False] * 3 + [True] * 4 + [False]  # rows 0-2: their past lies before the window
+    assert rows[1].tolist() == [False] * 2 + [True] * 6  # the padding rows themselves are no real rows
+    paper = FutureDDModel(5, 2, make_config("cpu", **WIDE))  # without a history the rows are the real rows
+    assert torch.equal(paper.window_prior(batch)[2], valid & ~padding)
+
+
+def test_planning_gives_the_prior_the_envs_last_k_observations():
+    k = 2
+    agent = tiny_agent(**{**WIDE, "prior_history": k})
+    agent.learn(tiny_episodes(), total_steps=2, progress_bar=False)
+    seen = []
+    agent.ema.prior.register_forward_hook(lambda module, args, out: seen.append(args[0].clone()))
+    observations = np.random.default_rng(0).standard_normal((5, 2, agent.observation_space.shape[0]))
+    state = None
+    for step, obs in enumerate(observations.astype(np.float32)):
+        _, state = agent.predict(obs, state=state, episode_start=np.array([step == 0, step == 3]))
+    normalized = torch.as_tensor(agent.obs_normalizer.normalize(observations.astype(np.float32)))
+    for step, x in enumerate(seen):
+        for env, start in ((0, 0), (1, 3 if step >= 3 else 0)):
+            past = [normalized[max(step - lag, start), env] for lag in range(k, 0, -1)]
+            torch.testing.assert_close(x[env], torch.cat([*past, normalized[step, env]]))
+
+
+def test_prior_history_settings_are_clear_errors():
+    with pytest.raises(ValueError, match="prior_history <= history"):
+        make_config("cpu", history=4, prior_history=5)
+    with pytest.raises(ValueError, match="prior_history needs start_padding='first'"):
+        make_config("cpu", start_padding="none", prior_history=2)
+    with pytest.raises(ValueError, match="prior_refit_steps >= 0"):
+        make_config("cpu", prior_refit_steps=-1)
+    model = FutureDDModel(5, 2, make_config("cpu", **WIDE, prior_history=2))
+    with pytest.raises(ValueError, match=r"past must be \(\.\.\., 2, 5\)"):
+        model.latent(torch.zeros(3, 5), 0.5, torch.randn)
+
+
+def _weights(network, prior: bool):
+    return {name: value for name, value in network.state_dict().items() if name.startswith("prior.") == prior}
+
+
+def test_refit_prior_fits_a_new_prior_on_the_frozen_encoder_and_touches_nothing_else(tmp_path):
+    agent = tiny_agent(**WIDE)
+    agent.learn(tiny_episodes(), total_steps=10, progress_bar=False)
+    before = latent_diagnostics(agent, tiny_episodes(), n_windows=64)["kl_prior"]
+    others = {name: value.clone() for name, value in _weights(agent.ema, prior=False).items()}
+    agent.refit_prior(tiny_episodes(), steps=200, prior_history=3, prior_layers=2)
+    assert agent.config.prior_history == 3 and agent.config.prior_layers == 2
+    assert agent.ema.prior.embed[0].in_features == 4 * agent.observation_space.shape[0] + 1
+    after = latent_diagnostics(agent, tiny_episodes(), n_windows=64)["kl_prior"]
+    assert after < 0.8 * before, (before, after)
+    for name, value in _weights(agent.ema, prior=False).items():
+        assert torch.equal(value, others[name]), name
+    for name, value in _weights(agent.model, prior=True).items():  # both networks plan and train with it
+        assert torch.equal(value, agent.ema.state_dict()[name]), name
+    agent.save(tmp_path / "refit")
+    loaded = type(agent).load(tmp_path / "refit")
+    assert loaded.config == agent.config
+    obs = np.zeros((2, agent.observation_space.shape[0]), dtype=np.float32)
+    np.testing.assert_array_equal(loaded.predict(obs)[0], agent.predict(obs)[0])
+    agent.learn(tiny_episodes(), total_steps=12, progress_bar=False)  # trains on, with the refitted prior
+
+
+def test_prior_refit_steps_refits_when_learning_ends_as_refit_prior_does():
+    joint = tiny_agent(**WIDE, prior_history=2)
+    joint.learn(tiny_episodes(), total_steps=6, progress_bar=False)
+    refit = tiny_agent(**WIDE, prior_history=2, prior_refit_steps=20)
+    refit.learn(tiny_episodes(), total_steps=6, progress_bar=False)
+    for name, value in _weights(refit.ema, prior=False).items():  # the prior's config changes nothing else
+        assert torch.equal(value, joint.ema.state_dict()[name]), name
+    assert any(not torch.equal(v, joint.ema.state_dict()[n]) for n, v in _weights(refit.ema, prior=True).items())
+    joint.refit_prior(tiny_episodes(), prior_refit_steps=20)
+    assert joint.config == refit.config
+    for name, value in _weights(refit.ema, prior=True).items():
+        assert torch.equal(value, joint.ema.state_dict()[name]), name
+
+
+def test_refit_prior_refuses_what_it_cannot_refit():
+    agent = tiny_agent(**WIDE)
+    with pytest.raises(ValueError, match="not trained yet"):
+        agent.refit_prior(tiny_episodes(), steps=5)
+    agent.learn(tiny_episodes(), total_steps=2, progress_bar=False)
+    with pytest.raises(ValueError, match="changes only the prior's fields"):
+        agent.refit_prior(tiny_episodes(), steps=5, unet_dim=16)
+    with pytest.raises(ValueError, match="steps >= 1"):
+        agent.refit_prior(tiny_episodes())
+    dd = tiny_agent(variant="dd")
+    with pytest.raises(ValueError, match="no prior to refit"):
+        dd.refit_prior(tiny_episodes(), steps=5)
+    assert "prior_history" in PRIOR_FIELDS and "unet_dim" not in PRIOR_FIELDS
+
+
+def test_diagnostics_read_a_history_prior():
+    agent = tiny_agent(**WIDE, prior_history=3)
+    agent.learn(tiny_episodes(), total_steps=2, progress_bar=False)
+    stats = latent_diagnostics(agent, tiny_episodes(), n_windows=16)
+    assert np.isfinite(stats["kl_prior"]) and len(stats["prior_mu_std"]) == agent.config.latent_dim
+    plan = planning_diagnostics(agent, tiny_episodes(), n_windows=16)
+    assert np.isfinite(plan["plan_next_obs_mse"]) and np.isfinite(plan["plan_with_encoder_z"]["next_obs_mse"])
