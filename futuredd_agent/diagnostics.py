@@ -78,8 +78,9 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     deterministic planning does: the prior's mean, or a sample with plan_latent="sample"), against the data's
     next observation and action (both normalized). A broken planner shows errors far above the inverse dynamics'
     own error on the real next observation (``inverse_on_data_mse``). ``plan_with_encoder_z`` (with in-painted
-    z): the same plans with the encoder's mean on the history rows, which has seen the future: what a prior that
-    matched the encoder would give, so its distance to the first pair is the prior gap's cost. With
+    z): the same plans with the encoder's mean on the history rows, which has seen the future. It is an oracle,
+    not a target a prior can reach: with ``future_offset`` 1 the last history rows' futures hold the very next
+    observation and action the plan is scored on, where a prior reads only the past. With
     ``prior_history``, a history row whose past starts before the window takes the window's first row as it.
     ``plan_action_mse_with_true_dim``: the plan's action error with one planned dim of the next row set to the
     data's, per kept dim: the dims whose plan errors cost the actions most drop it most.
