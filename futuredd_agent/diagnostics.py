@@ -66,6 +66,15 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
     }
 
 
+def known_when_planning(batch: dict[str, torch.Tensor], history: int, future_offset: int) -> dict[str, torch.Tensor]:
+    """``batch`` with the encoder's stream cut to what planning knows at the current row (row ``history`` - 1): the
+    observations up to it and the actions before it (stream step i is window row i + ``future_offset``). A row's
+    future is then cut short, as at an episode's end, which the encoder has met in training."""
+    rows = torch.arange(batch["stream_obs_valid"].shape[1], device=batch["stream_obs_valid"].device) + future_offset
+    return {**batch, "stream_obs_valid": batch["stream_obs_valid"] & (rows <= history - 1),
+            "stream_action_valid": batch["stream_action_valid"] & (rows <= history - 2)}
+
+
 @torch.no_grad()
 def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, mask=None) -> dict[str, Any]:
     """How well the planning (EMA) networks denoise and plan on ``n_windows`` training windows; for DD too.
@@ -80,7 +89,9 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     own error on the real next observation (``inverse_on_data_mse``). ``plan_with_encoder_z`` (with in-painted
     z): the same plans with the encoder's mean on the history rows, which has seen the future. It is an oracle,
     not a target a prior can reach: with ``future_offset`` 1 the last history rows' futures hold the very next
-    observation and action the plan is scored on, where a prior reads only the past. With
+    observation and action the plan is scored on, where a prior reads only the past. ``plan_with_past_encoder_z``:
+    the same with the encoder's mean from what planning knows (``known_when_planning``): about what a prior that
+    reads the past could give. With
     ``prior_history``, a history row whose past starts before the window takes the window's first row as it.
     ``plan_action_mse_with_true_dim``: the plan's action error with one planned dim of the next row set to the
     data's, per kept dim: the dims whose plan errors cost the actions most drop it most.
@@ -150,6 +161,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         "n_windows": n_windows,
     }
     if cfg.uses_latent and cfg.inpaints_latent:
-        result["plan_with_encoder_z"] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(mu_q[:, :c])[:2],
-                                                 strict=True))
+        past_mu = first_row_on_padding(model.encode(known_when_planning(batch, c, cfg.future_offset))[0],
+                                       batch["row_padding"])
+        for name, z in (("plan_with_encoder_z", mu_q), ("plan_with_past_encoder_z", past_mu)):
+            result[name] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(z[:, :c])[:2], strict=True))
     return result

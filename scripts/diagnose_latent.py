@@ -80,6 +80,11 @@ def main(argv=None) -> None:
     report["planning"] = plan = planning_diagnostics(agent, data, args.windows)
     print(f"plan: next-observation MSE {plan['plan_next_obs_mse']:.4f}, action MSE {plan['plan_action_mse']:.4f} "
           f"(the inverse dynamics on the data's next observation: {plan['inverse_on_data_mse']:.4f})")
+    for name, label in (("plan_with_encoder_z", "the encoder's z (an oracle: it has seen the next steps)"),
+                        ("plan_with_past_encoder_z", "the encoder's z from what planning knows")):
+        if name in plan:
+            print(f"plan with {label}: next-observation MSE {plan[name]['next_obs_mse']:.4f}, action MSE "
+                  f"{plan[name]['action_mse']:.4f}")
     noisiest = max(plan["obs_eps_mse_per_dim"], key=int)
     print(f"eps MSE at k={noisiest} per kept dim: " + " ".join(
         f"{d}:{v:.3f}" for d, v in zip(mask.kept, plan["obs_eps_mse_per_dim"][noisiest], strict=True)))

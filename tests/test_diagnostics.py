@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from futuredd_agent import FutureDD
-from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
+from futuredd_agent.data import WindowSampler
+from futuredd_agent.diagnostics import known_when_planning, latent_diagnostics, planning_diagnostics
 
 
 def trained_agent(episodes, **overrides) -> FutureDD:
@@ -124,3 +125,21 @@ def test_the_encoder_z_plan_bypasses_the_prior_and_dd_has_none(hopper_random_epi
     assert set(base["plan_with_encoder_z"]) == {"next_obs_mse", "action_mse"}
     assert "plan_with_encoder_z" not in planning_diagnostics(trained_agent(hopper_random_episodes, variant="dd"),
                                                              hopper_random_episodes, n_windows=32)
+
+
+def test_the_past_encoder_z_reads_only_what_planning_knows(hopper_random_episodes):
+    agent = trained_agent(hopper_random_episodes)
+    cfg, model = agent.config, agent.ema
+    batch = WindowSampler(agent.masked_episodes(hopper_random_episodes), cfg, agent.obs_normalizer,
+                          agent.action_normalizer).sample(16, np.random.default_rng(0))
+    c, u = cfg.history, cfg.future_offset
+    rows = torch.arange(batch["stream_obs"].shape[1]) + u  # the window row of each stream step
+    moved = {**batch, "stream_obs": batch["stream_obs"] + 3.0 * (rows >= c)[None, :, None],
+             "stream_actions": batch["stream_actions"] + 3.0 * (rows >= c - 1)[None, :, None]}
+    past = model.encode(known_when_planning(batch, c, u))[0]
+    torch.testing.assert_close(model.encode(known_when_planning(moved, c, u))[0], past)  # the future is cut
+    assert not torch.allclose(model.encode(moved)[0], model.encode(batch)[0])  # which the full encoder reads
+    known = {**batch, "stream_obs": batch["stream_obs"] + 3.0 * (rows == c - 1)[None, :, None]}
+    assert not torch.allclose(model.encode(known_when_planning(known, c, u))[0], past)  # the current row is known
+    plan = planning_diagnostics(agent, hopper_random_episodes, n_windows=16)
+    assert set(plan["plan_with_past_encoder_z"]) == {"next_obs_mse", "action_mse"}
