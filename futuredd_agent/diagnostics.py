@@ -131,7 +131,13 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     def action_mse(actions: torch.Tensor) -> float:
         return float(((actions - data_action) ** 2).mean(-1)[has_action].mean())
 
+    plan_noise: list[torch.Tensor] = []
+
     def plan_errors(history_z: torch.Tensor | None) -> tuple[float, float, torch.Tensor]:
+        if plan_noise:  # every plan draws the first one's noise: their differences are the history z's alone
+            g.set_state(plan_noise[0])
+        else:
+            plan_noise.append(g.get_state())
         rows = history if history_z is None else torch.cat([history, history_z], dim=-1)
         actions, x0 = model.plan(rows, lengths, target, agent.guidance_weight, draw, "ddpm", cfg.diffusion_steps)
         return float(((x0[:, c, :obs_dim] - obs[:, c]) ** 2).mean(-1)[has_action].mean()), action_mse(actions), x0

@@ -143,3 +143,12 @@ def test_the_past_encoder_z_reads_only_what_planning_knows(hopper_random_episode
     assert not torch.allclose(model.encode(known_when_planning(known, c, u))[0], past)  # the current row is known
     plan = planning_diagnostics(agent, hopper_random_episodes, n_windows=16)
     assert set(plan["plan_with_past_encoder_z"]) == {"next_obs_mse", "action_mse"}
+
+
+def test_every_plan_draws_the_same_noise(hopper_random_episodes):
+    """With an encoder that ignores its input, the oracle's and the past-only z are one z: equal plans."""
+    agent = trained_agent(hopper_random_episodes)
+    with torch.no_grad():
+        agent.ema.encoder.head.weight.zero_()
+    plan = planning_diagnostics(agent, hopper_random_episodes, n_windows=16)
+    assert plan["plan_with_encoder_z"] == plan["plan_with_past_encoder_z"]
