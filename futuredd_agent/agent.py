@@ -247,24 +247,32 @@ class FutureDD:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             prior = self.model.make_prior(cfg).to(self.device)
+        before = self.config, self.ema.prior
         for network in (self.model, self.ema):
             network.config = cfg
         self.ema.prior = prior  # trained in place of the EMA's: planning reads the fitted weights themselves
         optimizer, rng = _adam(prior.parameters(), cfg.learning_rate), np.random.default_rng([self.seed, 1])
         progress = _progress(progress_bar, steps, 0, "FutureDD.refit_prior")
-        for _ in range(steps):
-            batch = {k: v.to(self.device) for k, v in sampler.sample(cfg.batch_size, rng).items()}
-            with torch.no_grad():
-                mu_q, log_std_q = self.ema.encode(batch)
-            loss, _ = self.ema.prior_kl(batch, mu_q, log_std_q)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+        try:
+            for _ in range(steps):
+                batch = {k: v.to(self.device) for k, v in sampler.sample(cfg.batch_size, rng).items()}
+                with torch.no_grad():
+                    mu_q, log_std_q = self.ema.encode(batch)
+                loss, _ = self.ema.prior_kl(batch, mu_q, log_std_q)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                if progress is not None:
+                    progress.update(1)
+                    progress.set_postfix(kl=f"{float(loss):.3f}", refresh=False)
+        except BaseException:  # an interrupted refit leaves the agent as it was
+            for network in (self.model, self.ema):
+                network.config = before[0]
+            self.ema.prior = before[1]
+            raise
+        finally:
             if progress is not None:
-                progress.update(1)
-                progress.set_postfix(kl=f"{float(loss):.3f}", refresh=False)
-        if progress is not None:
-            progress.close()
+                progress.close()
         prior.requires_grad_(False)
         self.model.prior = copy.deepcopy(prior).requires_grad_(True)
         self.config = cfg
@@ -331,7 +339,8 @@ class FutureDD:
             past = None
             if cfg.prior_history:  # start_padding="first": a running episode's history is full
                 past = torch.as_tensor(history[:, cfg.history - cfg.prior_history:, : o.shape[1]], device=device)
-                past[torch.as_tensor(starts)] = o[torch.as_tensor(starts)][:, None]  # before an episode, its first
+                began = torch.as_tensor(starts, device=device)
+                past[began] = o[began][:, None]  # before an episode, its first observation
             z = self.ema.latent(o, target, _drawer(generators, device),
                                 sample=not deterministic or cfg.plan_latent == "sample", past=past)
             s = torch.cat([o, z], dim=-1).cpu().numpy()

@@ -135,3 +135,22 @@ def test_diagnostics_read_a_history_prior():
     assert np.isfinite(stats["kl_prior"]) and len(stats["prior_mu_std"]) == agent.config.latent_dim
     plan = planning_diagnostics(agent, tiny_episodes(), n_windows=16)
     assert np.isfinite(plan["plan_next_obs_mse"]) and np.isfinite(plan["plan_with_encoder_z"]["next_obs_mse"])
+
+
+def test_an_interrupted_refit_leaves_the_agent_as_it_was(monkeypatch):
+    agent = tiny_agent(**WIDE)
+    agent.learn(tiny_episodes(), total_steps=2, progress_bar=False)
+    config, prior = agent.config, agent.ema.prior
+    calls = []
+
+    def stop(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return FutureDDModel.prior_kl(agent.ema, *args)
+
+    monkeypatch.setattr(agent.ema, "prior_kl", stop)
+    with pytest.raises(KeyboardInterrupt):
+        agent.refit_prior(tiny_episodes(), steps=10, prior_history=2)
+    assert agent.config == config and agent.model.config == config and agent.ema.config == config
+    assert agent.ema.prior is prior
