@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,7 @@ def refit_spec(spec: RunSpec, steps: int, overrides: dict[str, Any]) -> RunSpec:
     if already:
         raise ValueError(f"{spec.run_id} already sets {sorted(already)} in its config: refit a run without them")
     pairs = [f"{name}={json.dumps(value)}" for name, value in {**overrides, "prior_refit_steps": steps}.items()]
-    return RunSpec(**{**spec.__dict__, "config": ",".join(filter(None, [spec.config, *pairs]))})
+    return replace(spec, config=",".join(filter(None, [spec.config, *pairs])))
 
 
 def refit_run(record: dict[str, Any], results_dir: str | Path, steps: int, overrides: dict[str, Any],

@@ -42,8 +42,9 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
         n_windows, np.random.default_rng(seed))
     b = batch["obs"].shape[0]
     mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
-    mu_p, log_std_p, real = model.window_prior(batch)  # real rows (not a first row's copies) with their past
+    mu_p, log_std_p, with_past = model.window_prior(batch)  # the prior's statistics: rows whose past is known
     valid = batch["row_valid"]
+    real = valid & ~batch["row_padding"]  # the encoder's: real rows, not the copies of a first row
     pair_valid = batch["action_valid"][:, :-1] & valid[:, 1:]
 
     def inverse_mse(z: torch.Tensor) -> float:
@@ -54,12 +55,12 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
     shuffled = mu_q[torch.randperm(b, generator=torch.Generator().manual_seed(seed))]
     return {
         "kl_standard": float(masked_mean(gaussian_kl(mu_q, log_std_q).sum(-1), real)),
-        "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p).sum(-1), real)),
+        "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p).sum(-1), with_past)),
         "encoder_mu_std": mu_q[real].std(0).tolist(),
         "encoder_sigma": log_std_q[real].exp().mean(0).tolist(),
-        "prior_mu_std": mu_p[real].std(0).tolist(),
-        "prior_sigma": log_std_p[real].exp().mean(0).tolist(),
-        "prior_to_encoder_rms": float(((mu_q - mu_p)[real] ** 2).mean().sqrt()),
+        "prior_mu_std": mu_p[with_past].std(0).tolist(),
+        "prior_sigma": log_std_p[with_past].exp().mean(0).tolist(),
+        "prior_to_encoder_rms": float(((mu_q - mu_p)[with_past] ** 2).mean().sqrt()),
         "inverse_mse": {"encoder_mean": inverse_mse(mu_q), "prior_mean": inverse_mse(mu_p),
                         "zeros": inverse_mse(torch.zeros_like(mu_q)), "shuffled": inverse_mse(shuffled)},
         "n_windows": n_windows,
