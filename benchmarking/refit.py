@@ -65,9 +65,10 @@ def refit_run(record: dict[str, Any], results_dir: str | Path, steps: int, overr
                          f"differs in {differ})")
     with minari_root(datasets_root):
         data = spec.load_dataset()
-    if data.fingerprint() != record["dataset"]["sha256"]:
+    sha256 = data.fingerprint()
+    if sha256 != record["dataset"]["sha256"]:
         raise ValueError(f"{spec.dataset_id} here is not the data {spec.run_id} trained on (sha256 "
-                         f"{data.fingerprint()[:12]}, the run's {record['dataset']['sha256'][:12]}): collect it as "
+                         f"{sha256[:12]}, the run's {record['dataset']['sha256'][:12]}): collect it as "
                          f"that run's machine did")
     start = time.perf_counter()
     agent.refit_prior(data, steps=steps, prior_refit_steps=steps, **overrides)

@@ -31,7 +31,7 @@ from futuredd_agent.checkpoint import (
     versions,
     write_tensors,
 )
-from futuredd_agent.config import PRIOR_FIELDS, SAMPLERS, FutureDDConfig, make_config
+from futuredd_agent.config import PRIOR_FIELDS, SAMPLERS, VARIANTS, FutureDDConfig, make_config
 from futuredd_agent.data import (
     OBS_NORMALIZERS,
     CDFNormalizer,
@@ -238,6 +238,10 @@ class FutureDD:
         wrong = set(prior_overrides) - set(PRIOR_FIELDS)
         if wrong:
             raise ValueError(f"refit_prior changes only the prior's fields {PRIOR_FIELDS}; got {sorted(wrong)}")
+        fixed = {name: value for name, value in VARIANTS[self.variant].items()
+                 if name in prior_overrides and prior_overrides[name] != value}
+        if fixed:  # load() applies the variant again: the saved agent would not load
+            raise ValueError(f"the {self.variant} variant fixes {fixed}: a refit keeps it (train another variant)")
         cfg = replace(cfg, **prior_overrides)
         steps = cfg.prior_refit_steps if steps is None else int(steps)
         if steps < 1:

@@ -222,6 +222,10 @@ class WindowSampler:
             "row_returns": self.rtg[index] * row_valid,
             "returns": self.rtg[index[:, cfg.history - 1]][:, None],
         }
+        if cfg.prior_history:  # the k observations before the window: its first rows' past (the first row, repeated,
+            # before the episode, as planning has it)
+            before = t0[:, None] + np.arange(-cfg.prior_history, 0)
+            batch["obs_before"] = self.obs[offset + np.clip(before, 0, n)]
         if cfg.uses_latent:
             # One stream of future steps for the whole window: t0+u .. t0+H-1+u+L-1 (row t's future is a band of it).
             # Bands of padding rows reach before the episode; their z is the first row's (FutureDDModel.loss).

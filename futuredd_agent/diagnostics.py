@@ -42,9 +42,8 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
         n_windows, np.random.default_rng(seed))
     b = batch["obs"].shape[0]
     mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
-    mu_p, log_std_p, with_past = model.window_prior(batch)  # the prior's statistics: rows whose past is known
+    mu_p, log_std_p, real = model.window_prior(batch)  # the real rows: valid, not the copies of a first row
     valid = batch["row_valid"]
-    real = valid & ~batch["row_padding"]  # the encoder's: real rows, not the copies of a first row
     pair_valid = batch["action_valid"][:, :-1] & valid[:, 1:]
 
     def inverse_mse(z: torch.Tensor) -> float:
@@ -55,12 +54,12 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
     shuffled = mu_q[torch.randperm(b, generator=torch.Generator().manual_seed(seed))]
     return {
         "kl_standard": float(masked_mean(gaussian_kl(mu_q, log_std_q).sum(-1), real)),
-        "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p).sum(-1), with_past)),
+        "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p).sum(-1), real)),
         "encoder_mu_std": mu_q[real].std(0).tolist(),
         "encoder_sigma": log_std_q[real].exp().mean(0).tolist(),
-        "prior_mu_std": mu_p[with_past].std(0).tolist(),
-        "prior_sigma": log_std_p[with_past].exp().mean(0).tolist(),
-        "prior_to_encoder_rms": float(((mu_q - mu_p)[with_past] ** 2).mean().sqrt()),
+        "prior_mu_std": mu_p[real].std(0).tolist(),
+        "prior_sigma": log_std_p[real].exp().mean(0).tolist(),
+        "prior_to_encoder_rms": float(((mu_q - mu_p)[real] ** 2).mean().sqrt()),
         "inverse_mse": {"encoder_mean": inverse_mse(mu_q), "prior_mean": inverse_mse(mu_p),
                         "zeros": inverse_mse(torch.zeros_like(mu_q)), "shuffled": inverse_mse(shuffled)},
         "n_windows": n_windows,
@@ -92,8 +91,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     not a target a prior can reach: with ``future_offset`` 1 the last history rows' futures hold the very next
     observation and action the plan is scored on, where a prior reads only the past. ``plan_with_past_encoder_z``:
     the same with the encoder's mean from what planning knows (``known_when_planning``): about what a prior that
-    reads the past could give. With
-    ``prior_history``, a history row whose past starts before the window takes the window's first row as it.
+    reads the past could give. A ``prior_history`` prior reads each history row's true past, as ``predict``
+    gives it.
     ``plan_action_mse_with_true_dim``: the plan's action error with one planned dim of the next row set to the
     data's, per kept dim: the dims whose plan errors cost the actions most drop it most.
     """
@@ -150,7 +149,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
 
     planned_z = None
     if cfg.uses_latent:
-        past = obs[:, model.past_index(c)].reshape(b * c, cfg.prior_history, obs_dim) if cfg.prior_history else None
+        past = model.window_past(batch)
+        past = None if past is None else past[:, :c].reshape(b * c, cfg.prior_history, obs_dim)
         planned_z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw,
                                  sample=cfg.plan_latent == "sample", past=past).reshape(b, c, -1)
         planned_z = first_row_on_padding(planned_z, batch["row_padding"][:, :c])  # one z, as predict repeats it

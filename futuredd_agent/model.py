@@ -57,10 +57,20 @@ class FutureDDModel(nn.Module):
                      config.prior_condition == "obs_return", config.prior_hidden,
                      (config.log_std_min, config.log_std_max), config.prior_layers)
 
-    def past_index(self, rows: int, device=None) -> torch.Tensor:
-        """(rows, prior_history) window rows t-k .. t-1 of each row t, clamped to row 0."""
+    def window_past(self, batch: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """(B, H, k, obs_dim): each window row's k observations before it (k = ``prior_history``), taken from the
+        window and the batch's ``obs_before``, the k before the window; None without a history prior."""
         k = self.config.prior_history
-        return (torch.arange(rows, device=device)[:, None] - torch.arange(k, 0, -1, device=device)).clamp_min(0)
+        if not k:
+            return None
+        obs = batch["obs"]
+        before = batch.get("obs_before")
+        if before is None or before.shape != (obs.shape[0], k, obs.shape[2]):
+            raise ValueError(f"a prior_history={k} prior needs the batch's obs_before, the {k} observations before "
+                             f"each window: ({obs.shape[0]}, {k}, {obs.shape[2]}); got "
+                             f"{None if before is None else tuple(before.shape)}")
+        rows = torch.arange(obs.shape[1], device=obs.device)[:, None] + torch.arange(k, device=obs.device)
+        return torch.cat([before, obs], dim=1)[:, rows]  # row t: o_{t-k} .. o_{t-1}
 
     def prior_input(self, obs: torch.Tensor, past: torch.Tensor | None = None) -> torch.Tensor:
         """What the prior reads: o_{t-k..t}, flattened oldest first; ``past`` (..., k, obs_dim) the k before o."""
@@ -74,14 +84,11 @@ class FutureDDModel(nn.Module):
 
     def window_prior(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """p(z_t | ...) for every row of the batch's windows, (mu, log_std) each (B, H, latent_dim), and (B, H)
-        which rows' past lies in the window or before the episode (start_padding="first" repeats its first row,
-        as planning does): only those rows train or measure a prior with ``prior_history``."""
-        obs, padding = batch["obs"], batch["row_padding"]
-        h = obs.shape[1]
-        past = obs[:, self.past_index(h, obs.device)] if self.config.prior_history else None
-        mu, log_std = self.prior(self.prior_input(obs, past), batch["row_returns"][..., None])
-        rows = (torch.arange(h, device=obs.device) >= self.config.prior_history) | padding[:, :1]
-        return mu, log_std, rows & batch["row_valid"] & ~padding
+        the real rows, which train and measure it: valid, and no padding before the episode (whose z is the first
+        row's). A ``prior_history`` prior reads each row's true past (``window_past``)."""
+        obs = batch["obs"]
+        mu, log_std = self.prior(self.prior_input(obs, self.window_past(batch)), batch["row_returns"][..., None])
+        return mu, log_std, batch["row_valid"] & ~batch["row_padding"]
 
     def prior_kl(self, batch, mu_q: torch.Tensor, log_std_q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """KL(q || p) over the rows ``window_prior`` names, with q held fixed (the prior chases the encoder,

@@ -1,12 +1,15 @@
 """The prior beyond the paper: conditioned on the recent past (prior_history), and fitted afresh on a trained,
 frozen encoder (refit_prior, prior_refit_steps)."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
 
 from futuredd_agent import make_config
 from futuredd_agent.config import PRIOR_FIELDS
+from futuredd_agent.data import WindowSampler, episodes_from
 from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
 from futuredd_agent.model import FutureDDModel
 from tests.agent_job import TINY, tiny_agent, tiny_episodes
@@ -18,29 +21,52 @@ def test_the_prior_reads_exactly_row_t_and_the_k_rows_before_it():
     torch.manual_seed(0)
     k, h = 2, 8
     model = FutureDDModel(5, 2, make_config("cpu", **WIDE, prior_history=k))
-    batch = {"obs": torch.randn(1, h, 5), "row_returns": torch.rand(1, h), "row_valid": torch.ones(1, h, dtype=bool),
-             "row_padding": torch.zeros(1, h, dtype=bool)}
+    batch = {"obs": torch.randn(1, h, 5), "obs_before": torch.randn(1, k, 5), "row_returns": torch.rand(1, h),
+             "row_valid": torch.ones(1, h, dtype=bool), "row_padding": torch.zeros(1, h, dtype=bool)}
     base = model.window_prior(batch)[0]
-    for row in range(h):
-        moved = {**batch, "obs": batch["obs"].clone()}
-        moved["obs"][0, row] += 3.0
+    for position in range(k + h):  # the k observations before the window, then its rows
+        moved = {**batch, "obs": batch["obs"].clone(), "obs_before": batch["obs_before"].clone()}
+        if position < k:
+            moved["obs_before"][0, position] += 3.0
+        else:
+            moved["obs"][0, position - k] += 3.0
         changed = (model.window_prior(moved)[0] - base).abs().amax(-1)[0] > 1e-6
-        # Rows before row k take row 0 as their past: what their past is when the window starts an episode.
-        reads = [{max(t - lag, 0) for lag in range(k + 1)} for t in range(h)]
-        assert torch.equal(changed, torch.tensor([row in r for r in reads])), row
+        reads = [set(range(t, t + k + 1)) for t in range(h)]  # row t: o_{t-k} .. o_t, at positions t .. t+k
+        assert torch.equal(changed, torch.tensor([position in r for r in reads])), position
+    with pytest.raises(ValueError, match=r"needs the batch's obs_before.*\(1, 2, 5\); got None"):
+        model.window_prior({k: v for k, v in batch.items() if k != "obs_before"})
 
 
-def test_only_rows_whose_past_is_known_train_the_prior():
+def test_the_sampler_gives_each_window_the_k_observations_before_it():
+    k = 3
+    config = make_config("cpu", **WIDE, prior_history=k)
+    episodes = episodes_from(tiny_episodes())
+    identity = SimpleNamespace(normalize=lambda x: x)
+    sampler = WindowSampler(episodes, config, identity, identity)
+    rng = np.random.default_rng(0)
+    batch = sampler.sample(256, np.random.default_rng(0))
+    episode, t0 = sampler.starts[rng.integers(len(sampler.starts), size=256)].T  # the sampler's own draw
+    assert (t0 < 0).any() and (t0 >= k).any()  # windows that start before their episode, and well inside it
+    for i in range(256):
+        obs = episodes.observations[episode[i]]
+        expected = obs[np.clip(np.arange(t0[i] - k, t0[i]), 0, None)]  # before the episode: its first row
+        np.testing.assert_array_equal(batch["obs_before"][i].numpy(), expected)
+    assert "obs_before" not in WindowSampler(episodes, make_config("cpu", **WIDE), identity, identity).sample(
+        4, np.random.default_rng(0))
+
+
+def test_every_real_row_trains_the_prior():
     model = FutureDDModel(5, 2, make_config("cpu", **WIDE, prior_history=3))
     padding = torch.zeros(2, 8, dtype=bool)
     padding[1, :2] = True  # window 1 starts two rows before its episode: the padding is the first row, repeated
     valid = torch.ones(2, 8, dtype=bool)
     valid[0, 7] = False  # past the episode's end
-    batch = {"obs": torch.randn(2, 8, 5), "row_returns": torch.rand(2, 8), "row_valid": valid, "row_padding": padding}
+    batch = {"obs": torch.randn(2, 8, 5), "obs_before": torch.randn(2, 3, 5), "row_returns": torch.rand(2, 8),
+             "row_valid": valid, "row_padding": padding}
     rows = model.window_prior(batch)[2]
-    assert rows[0].tolist() == [False] * 3 + [True] * 4 + [False]  # rows 0-2: their past lies before the window
+    assert rows[0].tolist() == [True] * 7 + [False]  # rows 0-2 read their past from obs_before
     assert rows[1].tolist() == [False] * 2 + [True] * 6  # the padding rows themselves are no real rows
-    paper = FutureDDModel(5, 2, make_config("cpu", **WIDE))  # without a history the rows are the real rows
+    paper = FutureDDModel(5, 2, make_config("cpu", **WIDE))  # without a history the rows are the same
     assert torch.equal(paper.window_prior(batch)[2], valid & ~padding)
 
 
@@ -122,6 +148,10 @@ def test_refit_prior_refuses_what_it_cannot_refit():
         agent.refit_prior(tiny_episodes(), steps=5, unet_dim=16)
     with pytest.raises(ValueError, match="steps >= 1"):
         agent.refit_prior(tiny_episodes())
+    wor = tiny_agent(variant="futuredd_wor")
+    wor.learn(tiny_episodes(), total_steps=2, progress_bar=False)
+    with pytest.raises(ValueError, match=r"futuredd_wor variant fixes \{'prior_condition': 'obs'\}"):
+        wor.refit_prior(tiny_episodes(), steps=5, prior_condition="obs_return")
     dd = tiny_agent(variant="dd")
     with pytest.raises(ValueError, match="no prior to refit"):
         dd.refit_prior(tiny_episodes(), steps=5)
