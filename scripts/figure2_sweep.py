@@ -3,6 +3,7 @@ seed-major sweep.
 
     nohup python scripts/figure2_sweep.py --save-agents runs/figure2/agents > figure2.log 2>&1 &
     python scripts/figure2_sweep.py --finish-by 17:40 ...   # start no run that would end after 17:40
+    python scripts/figure2_sweep.py --left                   # what is left, by method and mask
 
 Rerun the same line to resume: finished runs are skipped and a cut-off run resumes from its
 checkpoint. Absent datasets are collected first; the table and plots are rendered at the end.
@@ -12,8 +13,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 
 from benchmarking.figure2 import BASELINES, DIFFUSION, ONLINE_METHOD, SEEDS, TASKS, figure2_specs
+from benchmarking.runs import finished
 from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
 from pomdp_envs.cli import HelpFormatter
 
@@ -36,6 +39,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     add_finish_by(parser)
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--left", action="store_true",
+                        help="print the selected runs with no result in --out, by method and mask, and the next "
+                             "ones in sweep order (marking those with a checkpoint to resume); run nothing")
     return parser.parse_args(argv)
 
 
@@ -43,9 +49,23 @@ def specs_of(args: argparse.Namespace):
     return [spec for spec in figure2_specs(args.tasks, args.seeds) if spec.method in args.methods]
 
 
+def print_left(specs, out, shown: int = 10) -> None:
+    left = [spec for spec in specs if not finished(spec, out)]
+    counts = Counter(f"{spec.method} ({spec.mask})" for spec in left)
+    print(f"{len(left)} of {len(specs)} runs left in {out}" + (": " if counts else "")
+          + ", ".join(f"{name} {n}" for name, n in counts.items()))
+    for spec in left[:shown]:
+        print(f"  {spec.run_id}" + ("  (resumes from its checkpoint)" if spec.checkpoint_path(out).exists() else ""))
+    if len(left) > shown:
+        print(f"  ... and {len(left) - shown} more")
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     specs = specs_of(args)
+    if args.left:
+        print_left(specs, args.out)
+        return 0
     collect_missing(specs, args.root)
     return sweep_and_report(specs, args)
 

@@ -1,5 +1,6 @@
 """The Figure-2 grid: what issue 12's sweep runs, and that the committed results are runs of it."""
 
+import json
 from collections import Counter
 from pathlib import Path
 
@@ -47,3 +48,19 @@ def test_the_sweep_script_can_run_some_methods_of_the_grid_alone():
     assert [s.run_id for s in everything] == [s.run_id for s in figure2.figure2_specs()]
     baselines = script.specs_of(script.parse_args(["--methods", *figure2.BASELINES, "--seeds", "1"]))
     assert baselines == [s for s in everything if s.method in figure2.BASELINES and s.seed == 1] and baselines
+
+
+def test_left_lists_the_runs_without_a_result_and_marks_those_that_resume(tmp_path, capsys):
+    from dataclasses import asdict
+
+    script = load_script("scripts/figure2_sweep.py")
+    args = ["--methods", "bc", "--tasks", "Hopper", "--seeds", "0", "--out", str(tmp_path)]
+    done, cut, *rest = script.specs_of(script.parse_args(args))
+    done.result_path(tmp_path).parent.mkdir(parents=True)
+    done.result_path(tmp_path).write_text(json.dumps({"spec": asdict(done), "config": {}}))
+    cut.checkpoint_path(tmp_path).mkdir(parents=True)
+    assert script.main([*args, "--left"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == f"{1 + len(rest)} of {2 + len(rest)} runs left in {tmp_path}: bc (D2) {1 + len(rest)}"
+    assert out[1] == f"  {cut.run_id}  (resumes from its checkpoint)"
+    assert out[2:] == [f"  {spec.run_id}" for spec in rest] and done.run_id not in " ".join(out)
