@@ -17,6 +17,8 @@ from benchmarking.runs import ONLINE, RunSpec
 
 #: The paper's row order within an env.
 KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2, "online": 3}
+#: The tasks' order in issue 12's table (others after them, by name).
+TASK_ORDER = {"Hopper": 0, "Walker2d": 1, "HalfCheetah": 2}
 
 
 def welch_p(values, baseline, alternative: str = "greater") -> float | None:
@@ -69,11 +71,17 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
     plain runs before its config overrides'; see ``RunSpec.column``) and each cell's per-seed scores."""
     cells: dict[tuple[str, str], list[float]] = defaultdict(list)
     row_keys: dict[str, tuple] = {}
+    seen: set[str] = set()
     for record in records:
         spec = record["spec"]
         run = RunSpec(**spec)
+        if run.run_id in seen:  # a copy of a result under another folder of the results would count twice
+            raise ValueError(f"the results hold {run.run_id} twice: one result per run, or a cell counts a seed "
+                             f"twice")
+        seen.add(run.run_id)
         row = run.row
-        row_keys[row] = (spec["task"], KIND_ORDER.get(spec["kind"], len(KIND_ORDER)), spec["kind"],
+        row_keys[row] = (TASK_ORDER.get(spec["task"], len(TASK_ORDER)), spec["task"],
+                         KIND_ORDER.get(spec["kind"], len(KIND_ORDER)), spec["kind"],
                          spec.get("dataset_version", 0), spec["mask"])
         cells[(row, run.column)].append(record["scores"]["mean_normalized"])
     order = list(METHODS)
@@ -111,31 +119,43 @@ def markdown_table(records: list[dict]) -> str:
     header = "| dataset | " + " | ".join(column_label(m) for m in methods) + " |"
     lines = [header, "|---|" + "---|" * len(methods)]
     marked = False
+    counts = sorted({len(v) for v in cells.values()})
     for row in rows:
-        means = {m: float(np.mean(cells[(row, m)])) for m in methods if cells.get((row, m))}
-        best = max(means.values())
+        # As printed, so that equal cells are both bold; a row of one method has no best.
+        means = {m: round(float(np.mean(cells[(row, m)])), 1) for m in methods if cells.get((row, m))}
+        best = max(means.values()) if len(means) > 1 else None
         out = []
         for m in methods:
             scores = cells.get((row, m))
             if not scores:
                 out.append("–")
                 continue
-            text = f"**{format_cell(scores)}**" if means[m] == best else format_cell(scores)
+            text = format_cell(scores, count=len(counts) > 1)  # n in every cell where cells' n differ
+            text = f"**{text}**" if means[m] == best else text
             if m == MARKED[0]:
                 p = welch_p(scores, cells.get((row, MARKED[1]), []))
                 if p is not None and p < SIGNIFICANCE:
                     text, marked = f"{text} †", True
             out.append(text)
         lines.append(f"| {row} | " + " | ".join(out) + " |")
-    counts = sorted({len(v) for v in cells.values()})
     seeds = "/".join(str(c) for c in counts) + (" seed" if counts == [1] else " seeds")
     lines.append("")
     single = " (n=1: a single seed, no std)" if 1 in counts else ""
     dagger = (f" †: {METHODS[MARKED[0]].label} above {METHODS[MARKED[1]].label}, one-sided Welch t-test "
               f"p < {SIGNIFICANCE}." if marked else "")
     lines.append(f"Normalized score (D4RL, x100): mean ± std (ddof=1) over {seeds}{single} of each seed's mean over "
-                 f"its evaluation episodes; the best of each row in bold.{dagger}")
+                 f"its evaluation episodes; the best of each row in bold (a row of one method has none).{dagger} "
+                 f"Training budget: {budgets(records, methods)}.")
     return "\n".join(lines)
+
+
+def budgets(records: list[dict], methods: list[str]) -> str:
+    """Each column's training steps as the table's note states them: gradient steps offline, env steps online."""
+    steps: dict[str, set[int]] = defaultdict(set)
+    for record in records:
+        steps[RunSpec(**record["spec"]).column].add(int(record["spec"]["steps"]))
+    return "; ".join(f"{column_label(m)} " + " or ".join(f"{n:,}" for n in sorted(steps[m]))
+                     + (" gradient steps" if METHODS[column_method(m)].offline else " env steps") for m in methods)
 
 
 #: The smallest POMDP gap (normalized points) whose shares the gap table shows: below it the mask costs the

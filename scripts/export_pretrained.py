@@ -64,7 +64,9 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
         if name in missing:
             if name in shipped and (out / name / "agent.json").exists():  # the best we have, said to be so
                 best = {"run_id": record["run_id"], "mean_normalized": record["scores"]["mean_normalized"]}
-                index.append({**shipped[name], "superseded_by": best})
+                listed = any(same_run(shipped[name], r) for r in records)  # or from a results set since retired
+                index.append({**shipped[name], "seed_scores": scores, "superseded_by": best,
+                              "in_results": listed})
             continue
         index.append({"name": name, "run_id": record["run_id"], "seed": record["spec"]["seed"],
                       "gradient_steps": record["spec"]["steps"], "env_id": f"pomdp_envs/{record['spec']['task']}-"
@@ -79,9 +81,12 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
              "|---|---|---|---|---|---|---|"]
     for item in index:
         s = item["seed_scores"]
-        note = (f" (not the best seed: {item['superseded_by']['run_id']} scored "
-                f"{item['superseded_by']['mean_normalized']:.1f}, its agent was not kept)" if "superseded_by" in item
-                else "")
+        note = ""
+        if "superseded_by" in item:
+            note = (f" (not the best seed: {item['superseded_by']['run_id']} scored "
+                    f"{item['superseded_by']['mean_normalized']:.1f}, its agent was not kept"
+                    + ("" if item.get("in_results", True) else "; this export's run is not in these results, and "
+                       "'all seeds' are the current cell's") + ")")
         lines.append(f"| {item['name']} | {item['env_id']} | {item['gradient_steps']} | {item['seed']}{note} | "
                      f"{item['mean_normalized']:.1f} | {format_cell(s, count=True)} | {item['git_commit']} |")
     if missing:

@@ -61,10 +61,20 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
     assert json.loads((out / "index.json").read_text()) == index
     marked = export_pretrained.export([*records.values(), better], agents, out, ["medium"], ["dd"],
                                       allow_missing=True)
+    cell = sorted([records[0], records[1], better], key=lambda r: r["spec"]["seed"])
     assert marked == [{**index[0], "superseded_by": {"run_id": better["run_id"],
-                                                     "mean_normalized": better["scores"]["mean_normalized"]}}]
+                                                     "mean_normalized": better["scores"]["mean_normalized"]},
+                       "seed_scores": [r["scores"]["mean_normalized"] for r in cell], "in_results": True}]
     assert (shipped / "weights.safetensors").read_bytes() == weights
     assert "not the best seed" in (out / "README.md").read_text() and "seed7" in (out / "README.md").read_text()
+
+    # The shipped run's results set retired (another preset): the cell's seeds are the current ones, and README.md
+    # says the export's run is not among them.
+    retired = [{**r, "git_commit": "retrained"} for r in (*records.values(), better)]
+    moved = export_pretrained.export(retired, agents, out, ["medium"], ["dd"], allow_missing=True)
+    assert moved[0]["in_results"] is False and moved[0]["seed"] == best and moved[0]["superseded_by"]["run_id"] \
+        == better["run_id"]
+    assert "this export's run is not in these results" in (out / "README.md").read_text()
 
     # The same run id trained again (another commit) is another run: the export of the first is not taken for it.
     again = {**records[best], "git_commit": "another"}

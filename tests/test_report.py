@@ -15,9 +15,11 @@ def test_a_single_seed_cell_shows_n_1_and_the_note_says_so():
     records = [_record("dd", "medium", 0, 10.0), _record("dd", "medium", 1, 20.0),
                _record("sac_online", ONLINE, 0, 9.72)]
     lines = markdown_table(records).splitlines()
-    assert lines[2] == "| hopper-medium (D2) | **15.0 ± 7.1** | – |"  # std with ddof=1
-    assert lines[3] == "| hopper-online (D2) | – | **9.7 (n=1)** |"
+    # std with ddof=1; n in every cell, as cells' n differ; a row of one method has no best to bold
+    assert lines[2] == "| hopper-medium (D2) | 15.0 ± 7.1 (n=2) | – |"
+    assert lines[3] == "| hopper-online (D2) | – | 9.7 (n=1) |"
     assert "mean ± std (ddof=1) over 1/2 seeds (n=1: a single seed, no std)" in lines[-1]
+    assert lines[-1].endswith("Training budget: DD 1 gradient steps; SAC (online) 1 env steps.")
 
 
 def test_runs_of_one_method_under_another_config_get_a_column_of_their_own():
@@ -25,7 +27,21 @@ def test_runs_of_one_method_under_another_config_get_a_column_of_their_own():
     records += [_record("dd", "medium", 0, 40.0, config="unet_dim=64"), _record("bc", "medium", 0, 5.0)]
     lines = markdown_table(records).splitlines()
     assert lines[0] == "| dataset | DD | DD [unet_dim=64] | BC |"
-    assert lines[2] == "| hopper-medium (D2) | 15.0 ± 7.1 | **40.0 (n=1)** | 5.0 (n=1) |"
+    assert lines[2] == "| hopper-medium (D2) | 15.0 ± 7.1 (n=2) | **40.0 (n=1)** | 5.0 (n=1) |"
+
+
+def test_cells_equal_as_printed_are_both_bold_and_tasks_follow_the_issues_order():
+    records = [_record("dd", "medium", 0, 50.0), _record("bc", "medium", 0, 49.97)]
+    walker = {**_record("dd", "medium", 0, 1.0), "spec": RunSpec("dd", "Walker2d", "medium", "D2", 0, steps=1).__dict__}
+    cheetah = {**walker, "spec": RunSpec("dd", "HalfCheetah", "medium", "D2", 0, steps=1).__dict__}
+    lines = markdown_table([cheetah, *records, walker]).splitlines()
+    assert lines[2] == "| hopper-medium (D2) | **50.0 (n=1)** | **50.0 (n=1)** |"
+    assert [line.split(" |")[0] for line in lines[3:5]] == ["| walker2d-medium (D2)", "| halfcheetah-medium (D2)"]
+
+
+def test_a_run_given_twice_is_refused():
+    with pytest.raises(ValueError, match=r"hold hopper-medium-D2/dd/seed0 twice"):
+        markdown_table([_record("dd", "medium", 0, 1.0), _record("dd", "medium", 0, 1.0)])
 
 
 def test_futuredd_is_marked_where_it_beats_dd_with_p_below_0_05():
