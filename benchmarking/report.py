@@ -89,15 +89,27 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
     return sorted(row_keys, key=row_keys.get), methods, cells
 
 
-def mixed_datasets(records: list[dict]) -> dict[str, list[str]]:
-    """Rows whose runs recorded more than one dataset fingerprint (``dataset.sha256``; runs written before it
-    was recorded are left out), each with its fingerprints: their cells do not compare runs on the same data."""
+def _mixed(records: list[dict], field: str, group) -> dict[str, list[str]]:
+    """Groups (``group(spec)``) whose runs recorded more than one ``dataset.<field>``, each with its digests; runs
+    written before the field was recorded are left out."""
     seen: dict[str, set[str]] = defaultdict(set)
     for record in records:
-        digest = (record.get("dataset") or {}).get("sha256")
+        digest = (record.get("dataset") or {}).get(field)
         if digest:
-            seen[RunSpec(**record["spec"]).row].add(digest)
-    return {row: sorted(digests) for row, digests in sorted(seen.items()) if len(digests) > 1}
+            seen[group(RunSpec(**record["spec"]))].add(digest)
+    return {name: sorted(digests) for name, digests in sorted(seen.items()) if len(digests) > 1}
+
+
+def mixed_datasets(records: list[dict]) -> dict[str, list[str]]:
+    """Rows whose runs recorded more than one dataset fingerprint (``dataset.sha256``): their cells do not compare
+    runs on the same data."""
+    return _mixed(records, "sha256", lambda spec: spec.row)
+
+
+def mixed_collections(records: list[dict]) -> dict[str, list[str]]:
+    """Datasets whose runs, under any mask, recorded more than one collection fingerprint
+    (``dataset.collection_sha256``, which no mask changes): their POMDP gap compares runs on different episodes."""
+    return _mixed(records, "collection_sha256", lambda spec: spec.dataset)
 
 
 #: The comparison the table marks: FutureDD's cell gets a dagger where it beats DD's with p < SIGNIFICANCE.
@@ -247,6 +259,11 @@ def render_results(out: str | Path) -> str:
                          f"{row}: {', '.join(d[:12] for d in digests)}" for row, digests in mixed.items()))
     with contextlib.suppress(ValueError):  # no DD on F yet: no gap to show
         parts.append(pomdp_gap_table(records))
+        collections = mixed_collections(records)
+        if collections:
+            parts.append("**Warning: runs of these datasets trained on different collections** (under F and D2 "
+                         "alike; `dataset.collection_sha256`): " + "; ".join(
+                             f"{name}: {', '.join(d[:12] for d in digests)}" for name, digests in collections.items()))
     (out / "table.md").write_text("\n\n".join(parts) + "\n")
     tasks = sorted({r["spec"]["task"] for r in records})
     plots = [bar_chart([r for r in records if r["spec"]["task"] == task], out / f"scores_{task.lower()}.png",

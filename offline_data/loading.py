@@ -55,6 +55,11 @@ class MaskedDataset:
         return fingerprint([self.observations, self.actions, self.rewards, self.terminations, self.truncations,
                             self.episode_ends, self.final_observations])
 
+    def collection_fingerprint(self) -> str:
+        """SHA-256 of what no mask changes (actions, rewards, ends): equal for every mask of one collection, so that
+        runs under F and D2 can tell whether they trained on the same episodes."""
+        return fingerprint([self.actions, self.rewards, self.terminations, self.truncations, self.episode_ends])
+
     def episode_observations(self, i: int) -> np.ndarray:
         """Episode ``i``'s N+1 masked observations, as Minari stores them."""
         start, end = self.episode_starts[i], self.episode_ends[i]

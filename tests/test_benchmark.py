@@ -16,7 +16,7 @@ from scripts_module import load_script
 from stable_baselines3.common.callbacks import BaseCallback
 
 from benchmarking import sweep
-from benchmarking.report import load_results, markdown_table, mixed_datasets
+from benchmarking.report import load_results, markdown_table, mixed_collections, mixed_datasets
 from benchmarking.runs import ONLINE, REPO_ROOT, RunSpec, finished, git_commit, run_one
 from benchmarking.sweep import run_sweep
 
@@ -39,6 +39,8 @@ def test_sweep_writes_one_json_per_run_skips_them_on_rerun_and_renders(tiny_hopp
     assert record["config"]["class"] == "TD3BC" and record["config"]["alpha"] == 0.0
     other = json.loads(specs[1].result_path(tmp_path).read_text())
     assert len(record["dataset"]["sha256"]) == 64 and other["dataset"]["sha256"] == record["dataset"]["sha256"]
+    collection = record["dataset"]["collection_sha256"]
+    assert other["dataset"]["collection_sha256"] == collection != record["dataset"]["sha256"]
     assert record["machine"]["packages"]["torch"] == torch.__version__
     assert record["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert not mixed_datasets(load_results(tmp_path))
@@ -180,6 +182,24 @@ def test_rows_whose_runs_trained_on_different_data_are_named():
     records = [record("dd", 0, "a" * 64), record("futuredd", 0, "a" * 64), record("dd", 1, "b" * 64),
                record("dd", 0, "c" * 64, task="Walker2d"), {**record("dd", 1, None, task="Walker2d")}]
     assert mixed_datasets(records) == {"hopper-medium (D2)": ["a" * 64, "b" * 64]}
+
+
+def test_a_collection_fingerprint_is_the_same_under_every_mask_and_names_datasets_of_two(tiny_hopper):
+    from offline_data.loading import load_masked
+    from offline_data.minari_write import minari_root
+
+    data, _, root = tiny_hopper
+    with minari_root(root):
+        full = load_masked("pomdp/hopper/medium-v0", "pomdp_envs/Hopper-F-v0")
+    assert full.fingerprint() != data.fingerprint() and full.collection_fingerprint() == data.collection_fingerprint()
+
+    def record(mask, digest, task="Hopper"):
+        spec = RunSpec("dd", task, "medium", mask, 0, steps=1)
+        return {"spec": spec.__dict__, "scores": {"mean_normalized": 1.0}, "dataset": {"collection_sha256": digest}}
+
+    records = [record("F", "a" * 64), record("D2", "b" * 64), record("F", "c" * 64, "Walker2d"),
+               record("D2", "c" * 64, "Walker2d"), record("D2", None, "HalfCheetah")]
+    assert mixed_collections(records) == {"hopper-medium": ["a" * 64, "b" * 64]}
 
 
 def test_table_bolds_the_best_mean_and_reports_mean_and_std_over_seeds():
