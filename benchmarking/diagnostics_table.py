@@ -48,14 +48,14 @@ def read_report(path: str | Path) -> dict[str, Any]:
 def group_reports(paths) -> dict[str, list[dict[str, Any]]]:
     """Reports by label, in the order their first file came. Two configs under one label are refused."""
     by_config: dict[str, tuple[str, list[dict[str, Any]]]] = {}
-    seen: dict[str, Path] = {}
+    seen: dict[Path, Path] = {}
     for path in paths:
         report = read_report(path)
-        for made_by in (str(Path(path).resolve()), report.get("model")):  # one file, or one agent, counted twice
-            if made_by is not None and made_by in seen:
+        model = report.get("model")  # a trained-here report has none
+        for made_by in filter(None, (Path(path).resolve(), model and Path(model).resolve())):  # a file or agent twice
+            if made_by in seen:
                 raise ValueError(f"{path} repeats {seen[made_by]} ({made_by}): each agent is one seed of a row")
-            if made_by is not None:
-                seen[made_by] = Path(path)
+            seen[made_by] = Path(path)
         config = {**FutureDDConfig().to_dict(), **report["config"]}  # a field newer than the report: its default
         key = json.dumps([report["dataset"], report["env"], report.get("mask"), report["planning"].get("n_windows"),
                           config], sort_keys=True)

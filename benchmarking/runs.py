@@ -312,10 +312,15 @@ def prune_checkpoint_dirs(results_dir: str | Path) -> None:
         root.rmdir()
 
 
+#: Folders of a checkout that hold what runs write, not code: their changes do not make a commit ``-dirty``
+#: (a sweep rewrites ``results/<out>/table.md`` while its next runs train).
+OUTPUT_DIRS = ("results", "pretrained")
+
+
 def git_commit(root: str | Path = REPO_ROOT) -> str | None:
     """HEAD of the git checkout the code runs from (``root``), with ``-dirty`` when it has uncommitted
-    changes; None (``null`` in a run's JSON) without git, or where the code is not the top of a checkout: an
-    installed wheel, an unpacked sdist, or such a copy inside another project's repository."""
+    changes outside ``OUTPUT_DIRS``; None (``null`` in a run's JSON) without git, or where the code is not the
+    top of a checkout: an installed wheel, an unpacked sdist, or such a copy inside another project's repository."""
 
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True,
@@ -324,7 +329,9 @@ def git_commit(root: str | Path = REPO_ROOT) -> str | None:
     try:
         if Path(git("rev-parse", "--show-toplevel")).resolve() != Path(root).resolve():
             return None
-        head, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
+        head = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".",
+                    *(f":(exclude){folder}" for folder in OUTPUT_DIRS))
     except (OSError, subprocess.CalledProcessError, subprocess.TimeoutExpired):
         return None
     return head + ("-dirty" if dirty else "")

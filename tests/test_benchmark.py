@@ -285,6 +285,25 @@ def test_a_sweep_cut_mid_training_resumes_the_run_from_its_checkpoint(tiny_hoppe
     assert straight["wall_time_s"]["attempts"] == 1
 
 
+@pytest.mark.skipif(not shutil.which("git"), reason="needs git")
+def test_a_commit_is_dirty_for_changed_code_not_for_changed_results(tmp_path):
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                              check=True, timeout=60, capture_output=True, text=True).stdout.strip()
+
+    git("init", "-q")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "code.py").write_text("a = 1\n")
+    (tmp_path / "results" / "table.md").write_text("| a |\n")
+    git("add", "-A")
+    git("commit", "-q", "-m", "first")
+    head = git("rev-parse", "HEAD")
+    (tmp_path / "results" / "table.md").write_text("| b |\n")  # a sweep re-rendered its table
+    assert git_commit(tmp_path) == head
+    (tmp_path / "code.py").write_text("a = 2\n")
+    assert git_commit(tmp_path) == f"{head}-dirty"
+
+
 def test_git_commit_is_null_without_git_or_outside_a_checkout(tmp_path, monkeypatch):
     if shutil.which("git") and (REPO_ROOT / ".git").exists():
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,

@@ -67,7 +67,7 @@ def test_two_configs_under_one_label_a_repeated_report_and_a_foreign_file_are_re
     twin = json.loads(paths[0].read_text())
     first = {**twin, "model": "agents/a/seed0"}
     paths[0].write_text(json.dumps(first))
-    (tmp_path / "a_seed9.json").write_text(json.dumps(first))  # the same agent diagnosed twice
+    (tmp_path / "a_seed9.json").write_text(json.dumps({**first, "model": "agents/b/../a/seed0"}))  # the same agent
     with pytest.raises(ValueError, match="agents/a/seed0"):
         group_reports([paths[0], tmp_path / "a_seed9.json"])
     (tmp_path / "broken.json").write_text("{")

@@ -167,6 +167,27 @@ def test_diagnostics_read_a_history_prior():
     assert np.isfinite(plan["plan_next_obs_mse"]) and np.isfinite(plan["plan_with_encoder_z"]["next_obs_mse"])
 
 
+def test_planning_diagnostics_give_the_prior_each_history_rows_true_past(monkeypatch):
+    k = WIDE["history"]  # the whole history: the current row's past starts before every window
+    agent = tiny_agent(**WIDE, prior_history=k)
+    agent.learn(tiny_episodes(), total_steps=2, progress_bar=False)
+    seen = []
+    latent = agent.ema.latent
+    monkeypatch.setattr(agent.ema, "latent", lambda obs, *a, past=None, **kw: seen.append(past) or latent(
+        obs, *a, past=past, **kw))
+    planning_diagnostics(agent, tiny_episodes(), n_windows=32, seed=3)
+    episodes = agent.masked_episodes(tiny_episodes(), None)
+    sampler = WindowSampler(episodes, agent.config, agent.obs_normalizer, agent.action_normalizer)
+    episode, t0 = sampler.starts[np.random.default_rng(3).integers(len(sampler.starts), size=32)].T
+    assert (t0 > 0).sum() > 10  # most windows start inside their episode, so their first rows' past lies before it
+    past = seen[0].reshape(32, k, k, -1).numpy()  # (window, history row, lag, obs)
+    for i in range(32):
+        obs = agent.obs_normalizer.normalize(episodes.observations[episode[i]])
+        for row in range(k):
+            t = t0[i] + row
+            np.testing.assert_allclose(past[i, row], obs[np.clip(np.arange(t - k, t), 0, None)], rtol=0, atol=1e-6)
+
+
 def test_an_interrupted_refit_leaves_the_agent_as_it_was(monkeypatch):
     agent = tiny_agent(**WIDE)
     agent.learn(tiny_episodes(), total_steps=2, progress_bar=False)
