@@ -251,13 +251,13 @@ class FutureDD:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             prior = self.model.make_prior(cfg).to(self.device)
-        before = self.config, self.ema.prior
-        for network in (self.model, self.ema):
-            network.config = cfg
-        self.ema.prior = prior  # trained in place of the EMA's: planning reads the fitted weights themselves
         optimizer, rng = _adam(prior.parameters(), cfg.learning_rate), np.random.default_rng([self.seed, 1])
         progress = _progress(progress_bar, steps, 0, "FutureDD.refit_prior")
+        before = self.config, self.ema.prior
         try:
+            for network in (self.model, self.ema):
+                network.config = cfg
+            self.ema.prior = prior  # trained in place of the EMA's: planning reads the fitted weights themselves
             for _ in range(steps):
                 batch = {k: v.to(self.device) for k, v in sampler.sample(cfg.batch_size, rng).items()}
                 with torch.no_grad():
