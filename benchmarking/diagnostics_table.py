@@ -17,9 +17,10 @@ from typing import Any
 
 from futuredd_agent.config import FutureDDConfig
 
-#: (key in the report's ``planning``, column label). The first is the plan planning makes (z from the prior).
+#: (key in the report's ``planning``, column label). "prior": the plan planning makes (z from the prior), whose
+#: errors are ``planning``'s top-level ``plan_next_obs_mse`` and ``plan_action_mse``.
 PLANS = (
-    ("", "plan with the prior's z"),
+    ("prior", "plan with the prior's z"),
     ("plan_with_encoder_z", "the encoder's z (oracle)"),
     ("plan_with_past_encoder_z", "the encoder's z from the past"),
 )
@@ -27,7 +28,7 @@ PLANS = (
 
 def plan_errors(planning: dict[str, Any], key: str) -> tuple[float, float] | None:
     """(next-observation MSE, action MSE) of one plan of a report's ``planning``; None where it has no such plan."""
-    if not key:
+    if key == "prior":
         return planning["plan_next_obs_mse"], planning["plan_action_mse"]
     plan = planning.get(key)
     return None if plan is None else (plan["next_obs_mse"], plan["action_mse"])
@@ -77,7 +78,7 @@ def summarize(reports: list[dict[str, Any]]) -> dict[str, Any]:
         errors = [plan_errors(report["planning"], key) for report in reports]
         if any(error is None for error in errors):
             continue
-        summary["plans"][key or "prior"] = {
+        summary["plans"][key] = {
             name: {"min": min(values), "max": max(values), "mean": mean(values)}
             for name, values in (("next_obs_mse", [e[0] for e in errors]), ("action_mse", [e[1] for e in errors]))}
     if all("latent" in report for report in reports):  # DD's reports have no z
@@ -103,7 +104,7 @@ def markdown_table(groups: dict[str, list[dict[str, Any]]]) -> str:
         cells = [f"`{label}`", str(summary["n"]), format_stat(summary.get("kl_standard")),
                  format_stat(summary.get("kl_prior"))]
         for key, _ in PLANS:
-            plan = summary["plans"].get(key or "prior")
+            plan = summary["plans"].get(key)
             cells.append("–" if plan is None else
                          f"{format_stat(plan['next_obs_mse'])} ({format_stat(plan['action_mse'])})")
         lines.append("| " + " | ".join(cells) + " |")
