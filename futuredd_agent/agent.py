@@ -190,7 +190,7 @@ class FutureDD:
         self.model.train()
         progress = _progress(progress_bar, total_steps, self.num_timesteps)
         while self.num_timesteps < total_steps:
-            batch = {k: v.to(self.device) for k, v in sampler.sample(self.config.batch_size, self._data_rng).items()}
+            batch = sampler.sample(self.config.batch_size, self._data_rng, self.device)
             loss, logs = self.model.loss(batch)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -259,7 +259,7 @@ class FutureDD:
                 network.config = cfg
             self.ema.prior = prior  # trained in place of the EMA's: planning reads the fitted weights themselves
             for _ in range(steps):
-                batch = {k: v.to(self.device) for k, v in sampler.sample(cfg.batch_size, rng).items()}
+                batch = sampler.sample(cfg.batch_size, rng, self.device)
                 with torch.no_grad():
                     mu_q, log_std_q = self.ema.encode(batch)
                 loss, _ = self.ema.prior_kl(batch, mu_q, log_std_q)

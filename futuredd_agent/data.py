@@ -204,7 +204,9 @@ class WindowSampler:
         """The highest return-to-go of any step, in units of returns_scale."""
         return float(self.rtg.max())
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    def sample(self, batch_size: int, rng: np.random.Generator,
+               device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
+        """``batch_size`` windows drawn with ``rng``, as tensors on ``device`` (the CPU by default)."""
         cfg = self.config
         episode, t0 = self.starts[rng.integers(len(self.starts), size=batch_size)].T
         n = self.n_actions[episode][:, None]  # last row index of each episode
@@ -235,7 +237,7 @@ class WindowSampler:
             batch["stream_action_valid"] = (steps < n) & (steps >= 0)
             batch["stream_obs"] = self.obs[stream_index] * batch["stream_obs_valid"][..., None]
             batch["stream_actions"] = self.actions[stream_index] * batch["stream_action_valid"][..., None]
-        return {k: torch.as_tensor(np.ascontiguousarray(v)) for k, v in batch.items()}
+        return {k: torch.as_tensor(np.ascontiguousarray(v), device=device) for k, v in batch.items()}
 
 
 def episodes_from(dataset, mask=None) -> Episodes:

@@ -39,7 +39,7 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
     episodes = agent.masked_episodes(dataset, mask)
     model, cfg = agent.ema, agent.config
     batch = WindowSampler(episodes, cfg, agent.obs_normalizer, agent.action_normalizer).sample(
-        n_windows, np.random.default_rng(seed))
+        n_windows, np.random.default_rng(seed), agent.device)
     b = batch["obs"].shape[0]
     mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
     mu_p, log_std_p, real = model.window_prior(batch)  # the real rows: valid, not the copies of a first row
@@ -51,7 +51,7 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
         predicted = model.inverse_actions(states, valid)
         return float(masked_mean((predicted - batch["actions"][:, :-1]) ** 2, pair_valid[..., None]))
 
-    shuffled = mu_q[torch.randperm(b, generator=torch.Generator().manual_seed(seed))]
+    shuffled = mu_q[torch.randperm(b, generator=torch.Generator().manual_seed(seed)).to(mu_q.device)]
     return {
         "kl_standard": float(masked_mean(gaussian_kl(mu_q, log_std_q).sum(-1), real)),
         "kl_prior": float(masked_mean(gaussian_kl(mu_q, log_std_q, mu_p, log_std_p).sum(-1), real)),
@@ -100,33 +100,33 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         raise ValueError("the agent is not trained yet: learn() or load() it first")
     model, cfg = agent.ema, agent.config
     batch = WindowSampler(agent.masked_episodes(dataset, mask), cfg, agent.obs_normalizer,
-                          agent.action_normalizer).sample(n_windows, np.random.default_rng(seed))
+                          agent.action_normalizer).sample(n_windows, np.random.default_rng(seed), agent.device)
     obs, valid = batch["obs"], batch["row_valid"]
-    b, h, c, obs_dim = obs.shape[0], obs.shape[1], cfg.history, model.obs_dim
+    b, h, c, obs_dim, device = obs.shape[0], obs.shape[1], cfg.history, model.obs_dim, obs.device
     g = torch.Generator().manual_seed(seed)
-    history_rows = (torch.arange(h) < c).expand(b, h)
+
+    def draw(shape):  # on the CPU's generator, so that a seed gives the same noise on every device
+        return torch.randn(shape, generator=g).to(device)
+
+    history_rows = (torch.arange(h, device=device) < c).expand(b, h)
     states = obs
     if cfg.uses_latent:
         mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
-        states = torch.cat([obs, mu_q + log_std_q.exp() * torch.randn(mu_q.shape, generator=g)], dim=-1)
+        states = torch.cat([obs, mu_q + log_std_q.exp() * draw(mu_q.shape)], dim=-1)
     planned_rows = (~history_rows & valid)[..., None].expand(-1, -1, obs_dim)
     obs_eps, obs_eps_per_dim = {}, {}
     for k in sorted({cfg.diffusion_steps // 4, cfg.diffusion_steps // 2, cfg.diffusion_steps - 1}):
-        steps = torch.full((b,), k)
-        noise = torch.randn(states.shape, generator=g)
+        steps = torch.full((b,), k, device=device)
+        noise = draw(states.shape)
         x_k = torch.where(model.known(history_rows), states, model.diffusion.q_sample(states, steps, noise))
-        eps = model.unet(x_k * valid[..., None], steps, batch["returns"], torch.ones(b))
+        eps = model.unet(x_k * valid[..., None], steps, batch["returns"], torch.ones(b, device=device))
         per_dim = ((eps - noise)[..., :obs_dim] ** 2)[planned_rows].reshape(-1, obs_dim).mean(0)
         obs_eps[str(k)], obs_eps_per_dim[str(k)] = float(per_dim.mean()), per_dim.tolist()
     history, target = obs[:, :c], float(agent.target_return)
-
-    def draw(shape):
-        return torch.randn(shape, generator=g)
-
     has_action = batch["action_valid"][:, c - 1] & valid[:, c]
     data_action = batch["actions"][:, c - 1]
 
-    lengths = torch.full((b,), c)
+    lengths = torch.full((b,), c, device=device)
 
     def action_mse(actions: torch.Tensor) -> float:
         return float(((actions - data_action) ** 2).mean(-1)[has_action].mean())
@@ -156,7 +156,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         planned_z = first_row_on_padding(planned_z, batch["row_padding"][:, :c])  # one z, as predict repeats it
     next_obs_mse, plan_action_mse, x0 = plan_errors(planned_z)
     real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)
-    on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool))[:, 0]
+    on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool, device=device))[:, 0]
     result = {
         "obs_eps_mse": obs_eps,
         "obs_eps_mse_per_dim": obs_eps_per_dim,

@@ -48,6 +48,7 @@ def main(argv=None) -> None:
     parser.add_argument("--windows", type=int, default=512)
     parser.add_argument("--episodes", type=int, default=0, help="evaluation episodes (0: none)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="cpu", help="torch device to load or train the agent on")
     parser.add_argument("--out", default="runs/diagnose_latent.json")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -55,12 +56,12 @@ def main(argv=None) -> None:
     env_kwargs = {} if args.mask is None else {"mask": args.mask}
     mask = pomdp_envs.get_mask(args.env, **env_kwargs)
     if args.model is not None:
-        agent = FutureDD.load(args.model)
+        agent = FutureDD.load(args.model, device=args.device)
         report["model"] = args.model
     else:
         env = gym.make(args.env, **env_kwargs)
         agent = FutureDD(env.observation_space, env.action_space, config=args.preset, seed=args.seed,
-                         mask=mask, **parse_overrides(args.set))
+                         device=args.device, mask=mask, **parse_overrides(args.set))
         env.close()
     with minari_root(args.root):
         data = load_masked(args.dataset, mask)

@@ -152,3 +152,16 @@ def test_every_plan_draws_the_same_noise(hopper_random_episodes):
         agent.ema.encoder.head.weight.zero_()
     plan = planning_diagnostics(agent, hopper_random_episodes, n_windows=16)
     assert plan["plan_with_encoder_z"] == plan["plan_with_past_encoder_z"]
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_the_diagnostics_run_on_the_agents_device_with_the_cpus_noise(hopper_random_episodes, tmp_path):
+    agent = trained_agent(hopper_random_episodes)
+    agent.save(tmp_path / "agent")
+    on_gpu = FutureDD.load(tmp_path / "agent", device="cuda")
+    for diagnose in (latent_diagnostics, planning_diagnostics):
+        cpu, gpu = (diagnose(a, hopper_random_episodes, n_windows=32) for a in (agent, on_gpu))
+        assert gpu["n_windows"] == 32
+        for key, value in cpu.items():  # the same windows and noise: equal up to the devices' rounding
+            if isinstance(value, float):
+                assert gpu[key] == pytest.approx(value, rel=1e-3, abs=1e-5), key
