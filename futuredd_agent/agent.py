@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
-from stable_baselines3.common.logger import Logger, configure
+from stable_baselines3.common.logger import Logger
 
 from futuredd_agent.checkpoint import (
     AGENT_JSON,
@@ -44,6 +44,7 @@ from futuredd_agent.data import (
 from futuredd_agent.model import FutureDDModel
 from offline_data.fingerprint import fingerprint
 from offline_data.safe_io import atomic_path, recover
+from offline_data.sb3_logs import resumable_logger
 from offline_data.torch_state import flatten_state, unflatten_state
 
 #: predict's defaults that an agent carries, and saves; each can be overridden per call.
@@ -160,9 +161,13 @@ class FutureDD:
         """Train until ``total_steps`` gradient steps in all (``resume`` continues the last checkpoint).
 
         Losses go to SB3's logger: to ``log_dir`` in ``log_formats`` (stdout, csv,
-        tensorboard, ...), or to a logger given by ``set_logger``. With
-        ``checkpoint_dir``, a training checkpoint is written there atomically every
-        ``config.checkpoint_every`` steps and at the end.
+        tensorboard, ...), or to a logger given by ``set_logger``; a resumed run whose
+        ``log_dir`` holds the earlier log logs into ``log_dir/resumed_at_<step>``. With
+        ``checkpoint_dir`` (a folder of its own: a checkpoint replaces it whole), a
+        training checkpoint is written there atomically every
+        ``config.checkpoint_every`` steps and at the end. ``total_steps`` counts
+        every step the agent has trained, as a checkpoint resumes it: to train 10k
+        more, ``learn(data, agent.num_timesteps + 10_000)``.
 
         ``dataset``: a Minari id or ``MinariDataset`` (full-state observations,
         masked with ``mask``, by default the agent's own), the arrays of
@@ -172,11 +177,20 @@ class FutureDD:
         episodes = self.masked_episodes(dataset, mask)
         self._dataset_fingerprint = episodes_fingerprint(episodes)  # a training state records it
         checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+        if checkpoint_dir is not None and log_dir is not None and (
+                Path(log_dir).resolve().is_relative_to(checkpoint_dir.resolve())):
+            raise ValueError(f"log_dir {log_dir} is inside checkpoint_dir {checkpoint_dir}, which each checkpoint "
+                             f"replaces whole: give the log a folder of its own")
         if resume:
             if checkpoint_dir is None:
                 raise ValueError("resume=True needs the checkpoint_dir to resume from")
             if (recover(checkpoint_dir) / TRAINER_JSON).exists():
                 self._load_training_state(checkpoint_dir)
+        if not resume and self.num_timesteps >= total_steps:
+            more = self.num_timesteps + total_steps
+            warnings.warn(f"the agent has trained {self.num_timesteps} steps, so learn(total_steps={total_steps}) "
+                          f"trains none: total_steps counts every step (learn(data, {more}) trains {total_steps} "
+                          f"more)", stacklevel=2)
         if self.obs_normalizer is None:
             self.obs_normalizer = OBS_NORMALIZERS[self.config.obs_normalization].fit(
                 np.concatenate(episodes.observations))
@@ -184,7 +198,7 @@ class FutureDD:
         if self.target_return is None:
             self.target_return = sampler.best_return
         if log_dir is not None:
-            self.set_logger(configure(str(log_dir), list(log_formats)))
+            self.set_logger(resumable_logger(log_dir, list(log_formats), self.num_timesteps))
         callback = init_callback(self, callback)
         callback.on_training_start(locals(), globals())
         self.model.train()
@@ -392,8 +406,9 @@ class FutureDD:
         obs = np.asarray(observation)
         if obs.dtype.kind not in "fiu":
             raise ValueError(f"expected a float observation array; got dtype {obs.dtype}")
-        if obs.ndim not in (1, 2) or obs.shape[-1] != dim:
-            raise ValueError(f"expected an observation of shape ({dim},) or (n_envs, {dim}); got {obs.shape}")
+        if obs.ndim not in (1, 2) or obs.shape[-1] != dim or obs.shape[0] == 0:
+            raise ValueError(f"expected an observation of shape ({dim},) or (n_envs, {dim}) with n_envs >= 1; "
+                             f"got {obs.shape}")
         if not np.isfinite(obs).all():
             raise ValueError("observation contains NaN or inf")
         single = obs.ndim == 1
@@ -449,7 +464,8 @@ class FutureDD:
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None) -> FutureDD:
-        """Load a saved agent; with ``env``, check that its spaces match the checkpoint's."""
+        """Load a saved agent; with ``env`` (an env, or SB3's or Gymnasium's vector env), check that its spaces and
+        mask match the checkpoint's."""
         path, meta = open_saved(path, AGENT_JSON, "FutureDD agent", FORMAT_VERSION)
         try:
             observation_space = box_from_dict(meta["observation_space"])
@@ -460,19 +476,26 @@ class FutureDD:
                 from pomdp_envs import ObservationMask
 
                 mask = ObservationMask.from_dict(meta["mask"])
-        except (KeyError, TypeError) as err:
+            variant, seed, num_timesteps = meta["variant"], meta["seed"], int(meta["num_timesteps"])
+            inference = {name: value for name, value in meta.get("inference", {}).items()
+                         if name in INFERENCE_SETTINGS}
+            for name in ("target_return", "guidance_weight"):
+                if inference.get(name) is not None:
+                    inference[name] = float(inference[name])
+        except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{path / AGENT_JSON} is corrupt or not a FutureDD agent: {err!r}") from err
         if env is not None:
-            for name, saved, actual in (("observation", observation_space, env.observation_space),
-                                        ("action", action_space, env.action_space)):
+            for name, saved in (("observation", observation_space), ("action", action_space)):
+                # a Gymnasium vector env's spaces are batched; its single_* are one env's, as SB3's VecEnv's are
+                actual = getattr(env, f"single_{name}_space", None) or getattr(env, f"{name}_space")
                 if not isinstance(actual, gym.spaces.Box) or not same_box(saved, actual):
                     raise ValueError(f"the env's {name} space {actual} does not match the checkpoint's {saved}")
             from futuredd_agent.checkpoint import check_env_mask
 
             check_env_mask(mask, env, path)  # same-size masks may keep other dims
         # The variant's overrides are already in the saved config; applying them again changes nothing.
-        agent = cls(observation_space, action_space, config=config, variant=meta["variant"], seed=meta["seed"],
-                    device=device, mask=mask)
+        agent = cls(observation_space, action_space, config=config, variant=variant, seed=seed, device=device,
+                    mask=mask)
         tensors = read_tensors(path / WEIGHTS)
         load_state_strict(agent.model, tensors, "ema." if meta.get("inference_only") else "model.", path / WEIGHTS)
         load_state_strict(agent.ema, tensors, "ema.", path / WEIGHTS)
@@ -481,10 +504,13 @@ class FutureDD:
                 agent.obs_normalizer = normalizer_from_dict(meta["obs_normalizer"], config.obs_normalization)
             except (KeyError, TypeError, ValueError) as err:
                 raise ValueError(f"{path / AGENT_JSON} has a corrupt observation normalizer: {err}") from err
-        agent.num_timesteps = int(meta["num_timesteps"])
-        for name, value in meta.get("inference", {}).items():
-            if name in INFERENCE_SETTINGS:
-                setattr(agent, name, value)
+        agent.num_timesteps = num_timesteps
+        for name, value in inference.items():
+            setattr(agent, name, value)
+        try:
+            agent._check_sampler(agent.sampler, agent.sampling_steps)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{path / AGENT_JSON} has corrupt inference settings: {err}") from err
         agent.model.eval()
         return agent
 

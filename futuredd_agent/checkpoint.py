@@ -98,14 +98,16 @@ def load_state_strict(module: torch.nn.Module, tensors: dict[str, torch.Tensor],
 
 
 def env_mask(env):
-    """The ``observation_mask`` an env exposes (every ``pomdp_envs`` env does, through its wrappers), or None."""
-    getter = getattr(env, "get_wrapper_attr", None)
-    if getter is None:
-        return None
+    """The ``observation_mask`` an env exposes (every ``pomdp_envs`` env does, through its wrappers; a vector env,
+    SB3's or Gymnasium's, through its first sub-env), or None."""
     try:
-        return getter("observation_mask")
+        if hasattr(env, "get_wrapper_attr"):
+            return env.get_wrapper_attr("observation_mask")
+        if hasattr(env, "get_attr"):  # SB3's VecEnv and Gymnasium's vector envs
+            return env.get_attr("observation_mask")[0]
     except AttributeError:
         return None
+    return None
 
 
 def check_same_mask(expected, actual, expected_what: str, actual_what: str) -> None:

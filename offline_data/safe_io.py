@@ -10,6 +10,28 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
+def _fsync(path: Path) -> None:
+    """Flush a file, or every file under a directory, and the directory itself to the disk: a rename is atomic,
+    but without this a power cut can leave the new name on empty or partial data."""
+    for file in [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]:
+        with open(file, "rb") as handle:
+            os.fsync(handle.fileno())
+    _fsync_dir(path if path.is_dir() else path.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # a platform that cannot open a directory (Windows): its renames are flushed by the OS
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def _previous(path: Path) -> Path:
     """Where :func:`atomic_path` keeps a directory's previous version while it swaps in the new one."""
     return path.with_name(f".{path.name}.old")
@@ -23,21 +45,36 @@ def atomic_path(path: str | os.PathLike):
     replaced by one rename. A directory cannot be renamed over a non-empty one,
     so it is swapped by two: the old version to ``.<name>.old``, then the new one
     to ``path``. A process killed between them leaves only ``.<name>.old``;
-    :func:`recover` (which readers of such directories call) puts it back.
+    :func:`recover` (which readers of such directories call) puts it back. A
+    directory holding a name that the new version lacks is not replaced
+    (``FileExistsError``): the swap would delete what some other writer put there.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)) / path.name
     try:
         yield tmp
+        _fsync(tmp)
         if tmp.is_dir() and recover(path).is_dir():
+            foreign = sorted(set(os.listdir(path)) - set(os.listdir(tmp)))
+            if foreign:
+                raise FileExistsError(f"refusing to replace {path}: it holds {foreign[:5]}, which are not part of "
+                                      f"what is written there ({sorted(os.listdir(tmp))}); write to another "
+                                      f"directory, or remove them")
             old = _previous(path)
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(tmp, path)  # a kill before this line leaves only `old`: see recover()
+            for attempt in range(3):
+                shutil.rmtree(old, ignore_errors=True)
+                os.replace(path, old)
+                try:
+                    os.replace(tmp, path)  # a kill before this line leaves only `old`: see recover()
+                    break
+                except OSError:  # a reader's recover() put `old` back between the renames: swap again
+                    if attempt == 2 or not path.is_dir():
+                        raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
+        _fsync_dir(path.parent)  # the renames themselves
     finally:
         shutil.rmtree(tmp.parent, ignore_errors=True)
 

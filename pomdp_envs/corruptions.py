@@ -26,6 +26,12 @@ class ObservationCorruption:
     flicker_prob: float = 0.0
 
     def __post_init__(self):
+        for name in ("noise_std", "dropout_prob", "flicker_prob"):  # "0.2" from a command line is 0.2
+            value = getattr(self, name)
+            try:
+                object.__setattr__(self, name, float(value))
+            except (TypeError, ValueError):
+                raise ValueError(f"{name} must be a number; got {value!r}") from None
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
             raise ValueError(f"noise_std must be a finite number >= 0; got {self.noise_std}")
         for name in ("dropout_prob", "flicker_prob"):

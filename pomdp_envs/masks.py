@@ -54,8 +54,8 @@ def _parse_items(text: str, layout: ObservationLayout) -> set[int]:
             indices.update(layout.group(item))
             continue
         try:
-            lo, _, hi = item.partition("-")
-            span = range(int(lo), int(hi or lo) + 1)
+            lo, dash, hi = item.partition("-")
+            span = range(int(lo), int(hi if dash else lo) + 1)  # "5-" has no end: int("") refuses it
         except ValueError:
             raise ValueError(
                 f"cannot read mask item {item!r}: {_ITEMS_HELP}; "

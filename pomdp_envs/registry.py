@@ -35,7 +35,7 @@ def registered_ids() -> list[tuple[str, str, str]]:
 def register_envs() -> None:
     for name, task in BASE_TASKS.items():
         for preset in [*PRESETS, None]:
-            kwargs = {"task": name} if preset is None else {"task": name, "mask": preset}
+            kwargs = {"task": name} if preset is None else {"task": name, "preset": preset}
             gym.register(
                 id=env_id(name, preset),
                 entry_point=ENTRY_POINT,

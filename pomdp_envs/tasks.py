@@ -171,19 +171,28 @@ def make_base_env(name: str, render_mode: str | None = None) -> tuple[gym.Env, O
 
 def make_pomdp_env(
     task: str,
-    mask: str = "F",
+    mask: str | None = None,
     mask_seed: int = 0,
     noise_std: float = 0.0,
     dropout_prob: float = 0.0,
     flicker_prob: float = 0.0,
     render_mode: str | None = None,
+    preset: str | None = None,
 ) -> gym.Env:
     """Entry point of every ``pomdp_envs/`` id. Bad configuration raises ``ValueError`` here.
 
     ``mask`` is a preset, ``keep:…``, ``drop:…`` or ``random:K`` (see
-    :class:`~pomdp_envs.masks.ObservationMask`); ``mask_seed`` picks the dims of
-    ``random:K`` once, so that the same mask can be rebuilt offline.
+    :class:`~pomdp_envs.masks.ObservationMask`; F, the full state, by default);
+    ``mask_seed`` picks the dims of ``random:K`` once, so that the same mask can be
+    rebuilt offline. ``preset`` is the mask a preset's id fixes (its registered
+    kwargs): such an id takes no ``mask``, which would contradict its name.
     """
+    if preset is not None and mask is not None:
+        from pomdp_envs.registry import env_id  # the registry imports this module
+
+        raise ValueError(f"{env_id(task, preset)} fixes the mask {preset}; for mask={mask!r}, make the configurable "
+                         f"id {env_id(task)}")
+    mask = preset or mask or "F"
     corruption = ObservationCorruption(noise_std=noise_std, dropout_prob=dropout_prob, flicker_prob=flicker_prob)
     env, layout = make_base_env(task, render_mode)
     try:

@@ -28,7 +28,6 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
-from stable_baselines3.common.logger import configure
 
 from offline_data.behavior import (
     SAC_KWARGS,
@@ -49,7 +48,8 @@ from offline_data.checkpoints import (
     task_selection,
     update_shipped_manifest,
 )
-from offline_data.safe_io import recover
+from offline_data.safe_io import atomic_path, recover
+from offline_data.sb3_logs import resumable_logger
 from pomdp_envs.cli import HelpFormatter
 
 
@@ -68,7 +68,8 @@ def train(args) -> None:
             print(f"no replay buffer in {resume_dir}: refilling it with the current policy")
             refill_replay_buffer(model, SAC_KWARGS["learning_starts"], seed=args.seed + model.num_timesteps)
         print(f"resumed {args.task} at {model.num_timesteps} steps")
-    model.set_logger(configure(str(run_dir / "logs"), ["csv", "tensorboard"] if args.tensorboard else ["csv"]))
+    model.set_logger(resumable_logger(run_dir / "logs", ["csv", "tensorboard"] if args.tensorboard else ["csv"],
+                                      model.num_timesteps))
     callback = CheckpointCallback(args.task, run_dir, every=args.checkpoint_every, seed=args.seed)
     remaining = args.total_steps - model.num_timesteps
     if remaining > 0:
@@ -95,13 +96,19 @@ def export(args) -> None:
     dest = SHIPPED_DIR / args.task / prefix
     acting = [chosen["medium"], *chosen["medium_replay"], *([] if kept else [chosen["expert"]])]
     used = {r.steps: r for r in acting}.values()
+    copies = {run_dir / r.file: dest / Path(r.file).name for r in used}
+    copies[run_dir / "manifest.json"] = dest / "run_manifest.json"
+    copies.update({run_dir / "resume" / name: dest / "resume" / name for name in ("parameters.safetensors",
+                                                                                  "state.json")})
+    missing = [str(source) for source in copies if not source.is_file()]
+    if missing:  # before anything is copied: a half-export would mix two runs' files
+        raise SystemExit(f"cannot export {args.task}: missing {missing[:5]} ({len(missing)} in all). A run seeded "
+                         f"from the shipped copy has only the shipped actors: choose among them (the shipped "
+                         f"--replay-every), or train the run again")
     check_versions_unchanged(args.task, {prefix + Path(r.file).name: run_dir / r.file for r in used})
-    (dest / "resume").mkdir(parents=True, exist_ok=True)
-    for record in used:
-        shutil.copyfile(run_dir / record.file, dest / Path(record.file).name)
-    shutil.copyfile(run_dir / "manifest.json", dest / "run_manifest.json")
-    for name in ("parameters.safetensors", "state.json"):
-        shutil.copyfile(run_dir / "resume" / name, dest / "resume" / name)
+    for source, target in copies.items():
+        with atomic_path(target) as tmp:  # a shipped actor that a dataset version acts with is never half-written
+            shutil.copyfile(source, tmp)
     update_shipped_manifest(args.task, chosen, args.run_name, keep_expert=args.keep_expert)
     print(f"exported {args.task} to {dest}: medium at {chosen['medium'].steps} steps "
           f"({chosen['medium'].return_mean:.0f}), expert at {chosen['expert'].steps} "

@@ -262,6 +262,43 @@ def test_load_errors_are_clear(trained, tmp_path):
         (tmp_path / name / AGENT_JSON).write_text(json.dumps(meta))
         with pytest.raises(ValueError, match=message):
             FutureDD.load(tmp_path / name)
+    for name, edit in (("h", {"num_timesteps": None}), ("i", {"variant": None}),
+                       ("j", {"inference": {"target_return": "high"}}),
+                       ("k", {"inference": {"sampler": "euler"}})):
+        trained.save(tmp_path / name)
+        meta = json.loads((tmp_path / name / AGENT_JSON).read_text())
+        meta.update(edit)
+        if edit == {"variant": None}:
+            del meta["variant"]
+        (tmp_path / name / AGENT_JSON).write_text(json.dumps(meta))
+        with pytest.raises(ValueError, match="corrupt"):
+            FutureDD.load(tmp_path / name)
+
+
+def test_load_checks_a_vector_envs_mask_and_one_envs_spaces(trained, tmp_path):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    trained.save(tmp_path / "a")  # trained on Hopper-D2: the same size as drop:0,1, other dims
+    for env in (make_vec_env("pomdp_envs/Hopper-v0", n_envs=2, env_kwargs={"mask": "drop:0,1"}),
+                gym.make_vec("pomdp_envs/Hopper-v0", num_envs=2, mask="drop:0,1")):
+        with pytest.raises(ValueError, match="masked"):
+            FutureDD.load(tmp_path / "a", env=env)
+        env.close()
+    for env in (make_vec_env("pomdp_envs/Hopper-D2-v0", n_envs=2), gym.make_vec("pomdp_envs/Hopper-D2-v0", 2)):
+        assert FutureDD.load(tmp_path / "a", env=env).num_timesteps == trained.num_timesteps
+        env.close()
+
+
+def test_save_refuses_to_delete_files_it_did_not_write(trained, tmp_path):
+    target = tmp_path / "mine"
+    target.mkdir()
+    (target / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="notes.txt"):
+        trained.save(target)
+    assert sorted(os.listdir(target)) == ["notes.txt"] and not list(tmp_path.glob(".mine*"))
+    trained.save(tmp_path / "agent")
+    trained.save(tmp_path / "agent", inference_only=True)  # its own files: replaced
+    assert sorted(os.listdir(tmp_path / "agent")) == sorted([AGENT_JSON, WEIGHTS])
 
 
 @pytest.mark.parametrize(
@@ -272,6 +309,7 @@ def test_load_errors_are_clear(trained, tmp_path):
         (np.array(["a"] * 9), "float observation"),
         (np.full(9, np.nan), "NaN or inf"),
         (np.array([np.inf] + [0.0] * 8), "NaN or inf"),
+        (np.zeros((0, 9)), "n_envs >= 1"),
     ],
 )
 def test_predict_rejects_bad_observations(trained, observation, message):
@@ -300,6 +338,32 @@ def test_log_dir_writes_stdout_csv_and_tensorboard(episodes, tmp_path, capsys):
     assert "train/" in printed and "diffusion" in printed and "kl_prior" in printed
     assert (tmp_path / "progress.csv").stat().st_size > 0
     assert list(tmp_path.rglob("events.out.tfevents.*"))
+
+
+def test_a_resumed_run_keeps_the_earlier_log_and_a_log_inside_the_checkpoint_is_refused(episodes, tmp_path):
+    logs, checkpoints = tmp_path / "logs", tmp_path / "ckpt"
+    tiny_agent().learn(episodes, total_steps=4, progress_bar=False, log_interval=1, log_dir=logs,
+                       checkpoint_dir=checkpoints)
+    earlier = (logs / "progress.csv").read_text()
+    assert len(earlier.splitlines()) == 5  # a header and 4 steps
+    tiny_agent().learn(episodes, total_steps=6, progress_bar=False, log_interval=1, log_dir=logs,
+                       checkpoint_dir=checkpoints, resume=True)
+    assert (logs / "progress.csv").read_text() == earlier
+    assert len((logs / "resumed_at_4" / "progress.csv").read_text().splitlines()) == 3
+    with pytest.raises(ValueError, match="inside checkpoint_dir"):
+        tiny_agent().learn(episodes, total_steps=2, progress_bar=False, log_dir=checkpoints / "logs",
+                           checkpoint_dir=checkpoints)
+
+
+def test_learn_warns_when_total_steps_asks_for_none(episodes):
+    agent = tiny_agent().learn(episodes, total_steps=2, progress_bar=False)
+    with pytest.warns(UserWarning, match=r"trains none.*learn\(data, 4\) trains 2 more"):
+        agent.learn(episodes, total_steps=2, progress_bar=False)
+    assert agent.num_timesteps == 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        agent.learn(episodes, total_steps=3, progress_bar=False)
+    assert agent.num_timesteps == 3
 
 
 def test_an_sb3_callback_can_stop_training(episodes):
@@ -468,3 +532,25 @@ def test_learn_rejects_data_of_the_wrong_width(episodes):
     agent = tiny_agent()
     with pytest.raises(ValueError, match="is the mask right"):
         agent.learn(episodes, total_steps=1, progress_bar=False, mask=pomdp_envs.get_mask("pomdp_envs/Hopper-P-v0"))
+
+
+def test_a_reader_that_recovers_mid_swap_does_not_break_the_writer(trained, tmp_path, monkeypatch):
+    """A load from another process between a checkpoint's two renames puts `.agent.old` back; the writer swaps
+    again instead of failing (which would stop training)."""
+    import offline_data.safe_io as safe_io
+
+    trained.save(tmp_path / "agent")
+    replace, calls = os.replace, []
+
+    def a_reader_between_the_renames(src, dst):
+        calls.append(dst)
+        result = replace(src, dst)
+        if len(calls) == 1:  # the old version is now `.agent.old`: a reader recovers it
+            safe_io.recover(tmp_path / "agent")
+        return result
+
+    monkeypatch.setattr(safe_io.os, "replace", a_reader_between_the_renames)
+    trained.save(tmp_path / "agent", inference_only=True)
+    monkeypatch.undo()
+    assert json.loads((tmp_path / "agent" / AGENT_JSON).read_text())["inference_only"] is True
+    assert not (tmp_path / ".agent.old").exists()

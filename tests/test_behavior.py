@@ -1,6 +1,7 @@
 """Behaviour-policy training state: saved without pickling, restored with or without its replay buffer."""
 
 import numpy as np
+import pytest
 import torch
 
 from offline_data.behavior import load_training_state, make_sac, refill_replay_buffer, save_training_state
@@ -138,6 +139,12 @@ def test_export_ships_the_actors_the_datasets_act_with_under_the_runs_name(tmp_p
     entry = checkpoints.shipped_manifest()["Hopper"]
     assert entry["run"] == "Hopper/dense" and entry["medium"]["file"] == "Hopper/dense/step_000010000.safetensors"
     assert checkpoints.shipped_run_dir("Hopper") == dest
+    (run / "actors/step_000011000.safetensors").rename(tmp_path / "away")  # a run seeded from a shipped copy
+    with pytest.raises(SystemExit, match=r"missing \[.*step_000011000.safetensors"):
+        train_behavior.main([*export, "--run-name", "partial", "--replay-every", "5000"])
+    assert not (shipped / "Hopper" / "partial").exists()  # nothing half-copied
+    assert checkpoints.shipped_manifest()["Hopper"]["run"] == "Hopper/dense"
+    (tmp_path / "away").rename(run / "actors/step_000011000.safetensors")
 
     # a rerun as far as medium, beside the shipped expert (11k, 90): medium is measured against a third of it
     rerun = [CheckpointRecord(s, f"actors/step_{s:09d}.safetensors", r, 1.0, 10, 1.0, 0, "rerun")

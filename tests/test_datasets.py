@@ -130,6 +130,14 @@ def test_normalized_score_uses_d4rl_constants(medium):
     np.testing.assert_allclose(masked.normalized_scores(returns), [0.0, 100.0, 25.0], rtol=1e-6)
 
 
+@pytest.mark.parametrize("task", ["Swimmer", "Ant27", "cheetah-run"])
+def test_a_task_without_d4rl_scores_or_with_extra_kwargs_is_refused_before_any_training(task):
+    from offline_data.behavior import make_sac
+
+    with pytest.raises(ValueError, match=rf"for {', '.join(sorted(D4RL_REF_SCORES))} only.*not '{task}'"):
+        make_sac(task, seed=0)
+
+
 @needs_checkpoint
 def test_episodes_match_seeded_rerollout(medium):
     """Stored actions replayed from the stored seed give the stored data exactly, and

@@ -285,8 +285,19 @@ def test_apply_rejects_states_of_the_wrong_size():
         ({"dropout_prob": float("nan")}, r"dropout_prob must be a probability"),
         ({"noise_std": -1.0}, r"noise_std must be a finite number >= 0"),
         ({"task": "Hopperr"}, r"unknown base task 'Hopperr'.*'Hopper'"),
+        ({"mask": "drop:5-"}, r"cannot read mask item '5-'"),
+        ({"dropout_prob": None}, r"dropout_prob must be a number; got None"),
+        ({"flicker_prob": "often"}, r"flicker_prob must be a number; got 'often'"),
     ],
 )
 def test_bad_configuration_fails_at_make_time(kwargs, message):
     with pytest.raises(ValueError, match=message):
         gym.make("pomdp_envs/Hopper-v0", **kwargs)
+
+
+def test_a_presets_id_refuses_another_mask_and_a_number_given_as_text_is_read():
+    with pytest.raises(ValueError, match=r"Hopper-D2-v0 fixes the mask D2; for mask='P'.*pomdp_envs/Hopper-v0"):
+        gym.make("pomdp_envs/Hopper-D2-v0", mask="P")
+    env = gym.make("pomdp_envs/Hopper-D2-v0", flicker_prob="0.5")
+    assert env.get_wrapper_attr("observation_mask").spec == "D2"
+    assert env.get_wrapper_attr("corruption").flicker_prob == 0.5
