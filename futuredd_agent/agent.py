@@ -437,6 +437,7 @@ class FutureDD:
             "format_version": FORMAT_VERSION,
             "variant": self.variant,
             "seed": self.seed,
+            "noise_seed": self._noise_seed,  # set_random_seed's, which predict's noise follows
             "config": self.config.to_dict(),
             "observation_space": box_to_dict(self.observation_space),
             "action_space": box_to_dict(self.action_space),
@@ -477,6 +478,7 @@ class FutureDD:
 
                 mask = ObservationMask.from_dict(meta["mask"])
             variant, seed, num_timesteps = meta["variant"], meta["seed"], int(meta["num_timesteps"])
+            noise_seed = int(meta.get("noise_seed", seed))  # saved before set_random_seed was: the seed's
             inference = {name: value for name, value in meta.get("inference", {}).items()
                          if name in INFERENCE_SETTINGS}
             for name in ("target_return", "guidance_weight"):
@@ -505,6 +507,7 @@ class FutureDD:
             except (KeyError, TypeError, ValueError) as err:
                 raise ValueError(f"{path / AGENT_JSON} has a corrupt observation normalizer: {err}") from err
         agent.num_timesteps = num_timesteps
+        agent.set_random_seed(noise_seed)
         for name, value in inference.items():
             setattr(agent, name, value)
         try:

@@ -187,6 +187,18 @@ def test_save_load_round_trip_gives_identical_actions(trained, tmp_path, inferen
         assert np.array_equal(a, b)
 
 
+def test_set_random_seed_survives_save_and_load(trained, tmp_path):
+    obs = np.linspace(-0.5, 0.5, 9)
+    trained.set_random_seed(123)
+    reseeded, _ = trained.predict(obs, episode_start=[True], deterministic=False)
+    trained.save(tmp_path / "a")
+    trained.set_random_seed(trained.seed)
+    default, _ = trained.predict(obs, episode_start=[True], deterministic=False)
+    assert not np.allclose(reseeded, default)  # the seed reaches the noise
+    loaded, _ = FutureDD.load(tmp_path / "a").predict(obs, episode_start=[True], deterministic=False)
+    np.testing.assert_array_equal(loaded, reseeded)
+
+
 def test_agent_level_inference_settings_survive_save_and_load(episodes, tmp_path):
     agent = tiny_agent().learn(episodes, total_steps=2, progress_bar=False)
     agent.guidance_weight, agent.target_return, agent.sampler, agent.sampling_steps = 1.6, 0.5, "ddim", 2
