@@ -128,6 +128,7 @@ def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, see
     obs_buf[:, 0] = obs
     bar = tqdm(total=steps, desc=desc, unit="step", disable=progress is not True, smoothing=0.05)
     report = progress if callable(progress) else None
+    counted = 0  # steps counted on the bar, at most ``steps`` (a disabled tqdm bar counts nothing itself)
     while active.any():
         actions = policy(obs)
         obs, rewards, terminations, truncations, _ = envs.step(actions)
@@ -137,7 +138,8 @@ def collect_episodes(envs: gym.vector.VectorEnv, policy: Policy, steps: int, see
         trunc_buf[rows, t] = truncations
         t += 1
         obs_buf[rows, t] = obs
-        new = min(int(active.sum()), max(steps - bar.n, 0))
+        new = min(int(active.sum()), max(steps - counted, 0))
+        counted += new
         bar.update(new)
         if report:
             report(new)

@@ -188,10 +188,13 @@ def test_masked_loading_equals_masked_env(medium):
 def test_timeouts_are_truncations_and_budget_holds():
     envs = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="sync", max_episode_steps=6,
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED})
-    episodes = collect_episodes(envs, RandomPolicy(envs.single_action_space, 0), 40, episode_seeds(0), False)
+    reported = []  # a worker's progress, as a function: it counts to the budget, never past it
+    episodes = collect_episodes(envs, RandomPolicy(envs.single_action_space, 0), 40, episode_seeds(0),
+                                reported.append)
     envs.close()
     total = sum(ep.steps for ep in episodes)
     assert 40 <= total < 40 + 6  # less than one full-length episode over, whatever the number of sub-envs
+    assert total > 40 and sum(reported) == 40
     timed_out = [ep for ep in episodes if ep.truncations[-1]]
     assert len(timed_out) >= 3 and all(ep.steps == 6 and not ep.terminations.any() for ep in timed_out)
     for ep in episodes:
