@@ -25,7 +25,7 @@ from baselines.persistence import (
     saved_mask,
 )
 from futuredd_agent.agent import init_callback
-from futuredd_agent.checkpoint import check_same_mask, read_json
+from futuredd_agent.checkpoint import check_same_mask, read_json, refuse_overtrained
 from offline_data.loading import MaskedDataset, load_masked
 from offline_data.safe_io import recover
 
@@ -111,7 +111,7 @@ class OfflineAlgorithm:
             self.mask = data.mask
         done = 0
         if resume and (recover(checkpoint_dir) / TRAINER_JSON).exists():
-            done = self._resume(Path(checkpoint_dir), data)
+            done = self._resume(Path(checkpoint_dir), data, total_steps)
         elif self.normalize_observations:
             self.obs_mean = data.observations.mean(axis=0)
             self.obs_std = data.observations.std(axis=0) + OBS_STD_EPS
@@ -147,7 +147,7 @@ class OfflineAlgorithm:
             "dataset": data.fingerprint(),
             "obs_mean": self.obs_mean.tolist(), "obs_std": self.obs_std.tolist()})
 
-    def _resume(self, directory: Path, data: MaskedDataset) -> int:
+    def _resume(self, directory: Path, data: MaskedDataset, total_steps: int) -> int:
         """Load the training state in ``directory``; returns the steps its ``learn`` call had done."""
         kwargs = json.loads(json.dumps(self._saved_kwargs()))  # as JSON gives it back (tuples as lists)
         saved = read_json(directory / TRAINER_JSON)
@@ -158,6 +158,7 @@ class OfflineAlgorithm:
             raise ValueError(f"the training state in {directory} was made on another dataset (fingerprint "
                              f"{saved.get('dataset')}, {saved.get('dataset_steps')} steps; this one's is "
                              f"{data.fingerprint()}, {data.num_steps} steps): use another checkpoint_dir")
+        refuse_overtrained(directory, saved.get("step", 0), total_steps)
         progress = load_training_state(self, directory)
         self.num_timesteps, self._n_updates = progress["num_timesteps"], progress["n_updates"]
         self.obs_mean, self.obs_std = np.asarray(progress["obs_mean"]), np.asarray(progress["obs_std"])

@@ -22,7 +22,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from baselines.offline import OfflineAlgorithm
 from baselines.persistence import load_weights, read_baseline, save_baseline
-from futuredd_agent.checkpoint import check_env_mask, env_mask
+from futuredd_agent.checkpoint import check_env_mask, env_mask, read_json, refuse_overtrained
 from offline_data.safe_io import recover
 
 
@@ -78,6 +78,8 @@ class OnlineSAC(SAC):
             raise ValueError("resume=True needs the checkpoint_dir to resume from")
         resumed = resume and (recover(checkpoint_dir) / "state.json").exists()
         if resumed:
+            saved = read_json(Path(checkpoint_dir) / "state.json").get("counters", {})
+            refuse_overtrained(Path(checkpoint_dir), saved.get("num_timesteps", 0), total_timesteps)
             load_training_state(self, Path(checkpoint_dir))
         if checkpoint_dir is not None:
             callback = [*(callback if isinstance(callback, list) else [callback] if callback else []),

@@ -2,8 +2,11 @@
 
 Every method (FutureDD, its variants and the SB3 baselines) is scored by this
 one function, so that scores are comparable. Episode ``i`` is reset with seed
-``seed + i``, whichever sub-env plays it, so a result does not depend on the
-number of envs. The planner sees all running envs in one batched ``predict``.
+``seed + i``, whichever sub-env plays it, so every method meets the same
+episodes. The planner sees all running envs in one batched ``predict``; a batched
+matrix product rounds by the batch's size (about 3e-7 on a BC agent's actions here),
+which MuJoCo's dynamics can grow, so an episode's return reproduces at the same
+``n_envs`` (recorded with each result), not always at another.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
+from futuredd_agent.checkpoint import check_same_mask, env_mask
 from offline_data.references import reference_scores
 
 #: ``progress(done_episodes, n_episodes)``, called as episodes end.
@@ -30,6 +34,7 @@ class EvaluationResult:
     lengths: list[int]
     normalized: list[float] | None  # 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores
     ref_scores: tuple[float, float] | None
+    n_envs: int | None = None  # the batch that played them: returns reproduce at the same n_envs
 
     @property
     def mean_return(self) -> float:
@@ -95,6 +100,12 @@ def evaluate(agent_or_model, env_id: str, n_episodes: int = 10, seed: int = 0, *
         kwargs["max_episode_steps"] = max_episode_steps
     envs = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED}, **kwargs)
+    try:  # a model trained on other dims of the same count would play without an error, and badly
+        check_same_mask(getattr(agent_or_model, "mask", None), env_mask(envs), "the model acts on observations "
+                        "masked", f"{env_id}")
+    except ValueError:
+        envs.close()
+        raise
     report = progress if callable(progress) else None
     bar = tqdm(total=n_episodes, desc=f"evaluate {env_id}", unit="ep", disable=progress is not True)
     returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
@@ -129,4 +140,4 @@ def evaluate(agent_or_model, env_id: str, n_episodes: int = 10, seed: int = 0, *
             obs, _ = envs.reset(seed=reset_seeds, options={"reset_mask": ended})
     normalized = None if refs is None else [100.0 * (r - refs[0]) / (refs[1] - refs[0]) for r in returns]
     return EvaluationResult(env_id=env_id, seed=seed, returns=[float(r) for r in returns],
-                            lengths=[int(n) for n in lengths], normalized=normalized, ref_scores=refs)
+                            lengths=[int(n) for n in lengths], normalized=normalized, ref_scores=refs, n_envs=n_envs)

@@ -27,6 +27,7 @@ from futuredd_agent.checkpoint import (
     open_saved,
     read_json,
     read_tensors,
+    refuse_overtrained,
     same_box,
     versions,
     write_tensors,
@@ -185,7 +186,7 @@ class FutureDD:
             if checkpoint_dir is None:
                 raise ValueError("resume=True needs the checkpoint_dir to resume from")
             if (recover(checkpoint_dir) / TRAINER_JSON).exists():
-                self._load_training_state(checkpoint_dir)
+                self._load_training_state(checkpoint_dir, total_steps)
         if not resume and self.num_timesteps >= total_steps:
             more = self.num_timesteps + total_steps
             warnings.warn(f"the agent has trained {self.num_timesteps} steps, so learn(total_steps={total_steps}) "
@@ -533,9 +534,9 @@ class FutureDD:
                        "dataset": self._dataset_fingerprint}
             (tmp / TRAINER_JSON).write_text(json.dumps(trainer))
 
-    def _load_training_state(self, directory: Path) -> None:
+    def _load_training_state(self, directory: Path, total_steps: int) -> None:
         """Every file is read and checked before anything is loaded: a state of another config or
-        dataset, or a corrupt one, is a ValueError and leaves the agent as it was."""
+        dataset, of more than ``total_steps``, or a corrupt one, is a ValueError and leaves the agent as it was."""
         meta, trainer = read_json(directory / AGENT_JSON), read_json(directory / TRAINER_JSON)
         weights, tensors = read_tensors(directory / WEIGHTS), read_tensors(directory / TRAINER_WEIGHTS)
         try:
@@ -552,6 +553,7 @@ class FutureDD:
         if dataset != self._dataset_fingerprint:
             raise ValueError(f"the checkpoint in {directory} was trained on another dataset (fingerprint "
                              f"{dataset}; this one's is {self._dataset_fingerprint}): use another checkpoint_dir")
+        refuse_overtrained(directory, num_timesteps, total_steps)
         load_state_strict(self.model, weights, "model.", directory / WEIGHTS)
         load_state_strict(self.ema, weights, "ema.", directory / WEIGHTS)
         self.obs_normalizer, self.num_timesteps = obs_normalizer, num_timesteps

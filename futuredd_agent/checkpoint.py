@@ -122,3 +122,12 @@ def check_env_mask(saved_mask, env, source) -> None:
     """With an env that exposes its mask, it must match the mask the checkpoint at ``source`` was trained with."""
     if env is not None:
         check_same_mask(saved_mask, env_mask(env), f"{source} was trained on observations masked", "the env")
+
+
+def refuse_overtrained(directory: Path, saved_steps: int, total_steps: int) -> None:
+    """A training state of more steps than ``total_steps`` cannot be resumed to them: loading it would return a
+    model trained longer than asked, and a record that says otherwise (a run cut off, then rerun with a smaller
+    budget into the same folder)."""
+    if int(saved_steps) > total_steps:
+        raise ValueError(f"the training state in {directory} has trained {saved_steps} steps, more than the "
+                         f"{total_steps} asked for: use another checkpoint_dir, or ask for at least {saved_steps}")

@@ -515,6 +515,10 @@ def test_resume_refuses_another_config_another_dataset_and_corrupt_files(episode
     resumed = tiny_agent().learn(episodes, total_steps=every + 1, progress_bar=False, checkpoint_dir=ckpt,
                                  resume=True)
     assert resumed.num_timesteps == every + 1
+    agent = tiny_agent()
+    with pytest.raises(ValueError, match=rf"has trained {every + 1} steps, more than the {every} asked for"):
+        agent.learn(episodes, total_steps=every, progress_bar=False, checkpoint_dir=ckpt, resume=True)
+    assert agent.num_timesteps == 0  # refused before anything was loaded
 
 
 def test_learn_takes_a_minari_id_a_minari_dataset_or_masked_arrays_alike(episodes, tmp_path, monkeypatch):

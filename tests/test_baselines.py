@@ -118,6 +118,8 @@ def test_cut_off_training_resumes_exactly(name, tiny_hopper, tmp_path):
             data, 40, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", resume=True)
     with pytest.raises(ValueError, match="needs the checkpoint_dir"):
         model(0).learn(data, 40, progress_bar=False, resume=True)
+    with pytest.raises(ValueError, match="has trained 40 steps, more than the 30 asked for"):  # a smaller budget
+        model(0).learn(data, 30, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", resume=True)
 
 
 def test_a_training_state_of_another_dataset_or_a_corrupt_one_is_refused(tiny_hopper, tmp_path):
@@ -203,6 +205,9 @@ def test_online_sac_cut_off_resumes_from_its_checkpoint(tmp_path):
     assert resumed.num_timesteps == 60 and resumed.replay_buffer.pos == 59
     np.testing.assert_array_equal(resumed.replay_buffer.observations[:39], model.replay_buffer.observations[:39])
     assert resumed._n_updates == 19 + 20  # the updates after steps 21-39, then one per new step
+    with pytest.raises(ValueError, match="has trained 60 steps, more than the 50 asked for"):
+        OnlineSAC(env_id, seed=1, learning_starts=20, batch_size=32).learn(
+            50, checkpoint_dir=tmp_path / "ckpt", resume=True)
 
 
 def test_online_sac_predict_stacks_frames_as_the_training_wrapper_does():

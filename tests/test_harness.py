@@ -53,6 +53,7 @@ def test_scores_do_not_depend_on_the_number_of_envs():
     one = evaluate(ConstantPolicy(action), ENV_ID, n_episodes=4, seed=7, n_envs=1)
     four = evaluate(ConstantPolicy(action), ENV_ID, n_episodes=4, seed=7, n_envs=4)
     assert one.returns == four.returns and one.lengths == four.lengths
+    assert (one.to_dict()["n_envs"], four.to_dict()["n_envs"]) == (1, 4)  # a batched model's rounding can differ
 
 
 def test_predict_gets_batched_envs_state_and_episode_starts():
@@ -86,6 +87,16 @@ def test_bad_arguments_are_clear_errors(kwargs, message):
 def test_an_object_without_predict_is_rejected():
     with pytest.raises(ValueError, match="has no predict"):
         evaluate(object(), ENV_ID, n_episodes=1)
+
+
+def test_a_model_of_another_mask_of_the_same_size_is_refused():
+    import pomdp_envs
+
+    policy = ConstantPolicy(np.zeros(3))
+    policy.mask = pomdp_envs.get_mask(ENV_ID)  # D2: drops qvel[0], qvel[1]
+    with pytest.raises(ValueError, match="masked"):
+        evaluate(policy, "pomdp_envs/Hopper-v0", n_episodes=1, env_kwargs={"mask": "drop:0,1"})
+    assert evaluate(policy, ENV_ID, n_episodes=1, max_episode_steps=3).lengths == [3]
 
 
 class LinearPolicy:
