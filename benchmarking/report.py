@@ -14,6 +14,7 @@ import numpy as np
 
 from benchmarking.methods import METHODS
 from benchmarking.runs import ONLINE, RunSpec
+from offline_data.safe_io import atomic_path
 
 #: The paper's row order within an env.
 KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2, "online": 3}
@@ -240,8 +241,8 @@ def bar_chart(records: list[dict], path: str | Path, title: str = "") -> Path:
         ax.set_title(title)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    with atomic_path(path) as tmp:  # tmp keeps the name, so the format follows its extension
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
     return path
 
@@ -264,7 +265,8 @@ def render_results(out: str | Path) -> str:
             parts.append("**Warning: runs of these datasets trained on different collections** (under F and D2 "
                          "alike; `dataset.collection_sha256`): " + "; ".join(
                              f"{name}: {', '.join(d[:12] for d in digests)}" for name, digests in collections.items()))
-    (out / "table.md").write_text("\n\n".join(parts) + "\n")
+    with atomic_path(out / "table.md") as tmp:
+        tmp.write_text("\n\n".join(parts) + "\n")
     tasks = sorted({r["spec"]["task"] for r in records})
     plots = [bar_chart([r for r in records if r["spec"]["task"] == task], out / f"scores_{task.lower()}.png",
                        title=task) for task in tasks]

@@ -155,7 +155,8 @@ def _sweep_and_report(specs: Sequence[RunSpec], results_dir: str | Path, dataset
     print(f"{outcome.summary()}, in {time.perf_counter() - start:.0f} s")
     if outcome.failed:
         print("failed: " + ", ".join(outcome.failed), file=sys.stderr)
-    print(render_results(results_dir))
+    if load_results(results_dir):  # every run failed, or none was started: no table to render
+        print(render_results(results_dir))
     return 1 if outcome.failed else 0
 
 

@@ -9,6 +9,7 @@ apart in ``final_observations``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -97,7 +98,16 @@ def load_masked(dataset: str | minari.MinariDataset, mask: ObservationMask | str
     (e.g. ``pomdp_envs/Hopper-D2-v0``), or None for the full state.
     """
     if isinstance(dataset, str):
-        dataset = minari.load_dataset(dataset)
+        try:
+            dataset = minari.load_dataset(dataset)
+        except FileNotFoundError:
+            if not dataset.startswith("pomdp/"):  # a hosted id: Minari's own message says how to download it
+                raise
+            where = os.environ.get("MINARI_DATASETS_PATH", "unset, so ~/.minari/datasets")
+            raise FileNotFoundError(  # ours are made here, not downloaded: Minari's advice to download would fail
+                f"{dataset} is not among the local Minari datasets (MINARI_DATASETS_PATH: {where}), and the pomdp/ "
+                f"datasets are not hosted: collect it with scripts/collect_datasets.py (or benchmark.py "
+                f"--collect-missing) under the same root") from None
     if not isinstance(dataset, minari.MinariDataset):
         raise ValueError(f"dataset must be a Minari id or a MinariDataset; got {type(dataset).__name__}")
     name = dataset.spec.dataset_id

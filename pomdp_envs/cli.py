@@ -23,3 +23,14 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
 
     def _get_help_string(self, action: argparse.Action) -> str:
         return super()._get_help_string(action) if self._shows_default(action) else action.help
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number above 0 (a count of steps, episodes, ...)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number above 0, got {value}")
+    return value

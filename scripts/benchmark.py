@@ -22,25 +22,29 @@ from benchmarking.methods import METHODS
 from benchmarking.report import render_results
 from benchmarking.runs import DIFFUSION_METHODS, ONLINE, RunSpec
 from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
+from futuredd_agent.config import PRESETS
 from offline_data.checkpoints import dataset_version
 from offline_data.collect import KINDS
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
+from pomdp_envs.tasks import BASE_TASKS
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--methods", nargs="+", default=["futuredd", "dd", "futuredd_wor", "td3bc"],
                         choices=list(METHODS))
-    parser.add_argument("--tasks", nargs="+", default=["Hopper"])
+    parser.add_argument("--tasks", nargs="+", default=["Hopper"], choices=sorted(BASE_TASKS), metavar="TASK",
+                        help="pomdp_envs base tasks, e.g. Hopper Walker2d HalfCheetah")
     parser.add_argument("--kinds", nargs="+", default=["medium-replay", "medium", "medium-expert"], choices=KINDS)
     parser.add_argument("--mask", default="D2",
                         help="pomdp_envs mask: a preset (F, P, V, D2), or for offline methods any spec, e.g. drop:8 "
                              "(run ids write it without ':' and with '_' for ',', e.g. drop8_9)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--steps", type=int, default=1000, help="gradient steps of every offline method")
-    parser.add_argument("--online-steps", type=int, default=50_000, help="env steps of the online SAC baselines")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per run")
-    parser.add_argument("--preset", default="cpu", help="FutureDD config preset (cpu or paper)")
+    parser.add_argument("--steps", type=positive_int, default=1000, help="gradient steps of every offline method")
+    parser.add_argument("--online-steps", type=positive_int, default=50_000,
+                        help="env steps of the online SAC baselines")
+    parser.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes per run")
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="FutureDD config preset")
     parser.add_argument("--config", default="", metavar="KEY=VALUE,...",
                         help="FutureDD config overrides of the diffusion methods' runs, on top of --preset (the "
                              "baselines have none); part of their run ids, e.g. obs_normalization=cdf")
@@ -85,7 +89,10 @@ def main(argv=None) -> int:
     if args.report_only:
         print(render_results(args.out))
         return 0
-    specs = specs_from(args)
+    try:
+        specs = specs_from(args)  # a bad mask or config is a clear error here, before any run
+    except ValueError as err:
+        raise SystemExit(f"benchmark.py: error: {err}") from None
     if args.collect_missing:
         collect_missing(specs, args.root)
     return sweep_and_report(specs, args)

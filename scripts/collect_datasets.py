@@ -17,16 +17,19 @@ import argparse
 import torch
 
 from offline_data.build import build_datasets, check_ids_absent, format_built
+from offline_data.checkpoints import shipped_manifest
 from offline_data.collect import KINDS
 from offline_data.minari_write import datasets_root
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
-    parser.add_argument("--tasks", "--task", nargs="+", default=["Hopper"], help="base tasks, e.g. Hopper Walker2d")
+    parser.add_argument("--tasks", "--task", nargs="+", default=["Hopper"], choices=sorted(shipped_manifest()),
+                        metavar="TASK", help="base tasks with shipped behaviour checkpoints: "
+                        f"{', '.join(sorted(shipped_manifest()))}")
     parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
-    parser.add_argument("--steps", type=int, default=None,
+    parser.add_argument("--steps", type=positive_int, default=None,
                         help="steps per dataset (medium-expert gets twice: medium + expert); default 100000")
     parser.add_argument("--d4rl-sizes", action="store_true",
                         help="D4RL's sizes: 1M steps, 2M for medium-expert, medium's training steps for medium-replay")

@@ -74,10 +74,17 @@ def play(model, env: gym.Env, episodes: int, seed: int, deterministic: bool = Tr
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    env_id, kwargs = (args.env, {}) if args.env else trained_env(args.model)
-    env = make_env(env_id, kwargs, args.max_steps, args.video)
+    try:  # a wrong path, a mistyped id or an env the model was not trained for: a message, not a traceback
+        env_id, kwargs = (args.env, {}) if args.env else trained_env(args.model)
+        env = make_env(env_id, kwargs, args.max_steps, args.video)
+    except (FileNotFoundError, ValueError, gym.error.Error) as err:
+        raise SystemExit(f"enjoy.py: error: {err}") from None
+    before = set(Path(args.video).glob("*.mp4")) if args.video else set()
     try:
-        model = load_model(args.model, env=env, device=args.device)
+        try:
+            model = load_model(args.model, env=env, device=args.device)
+        except (FileNotFoundError, ValueError) as err:
+            raise SystemExit(f"enjoy.py: error: {err}") from None
         settings = ", ".join(f"{k}={v}" for k, v in kwargs.items())
         print(f"{type(model).__name__} from {args.model} on {env_id}{f' ({settings})' if settings else ''}: "
               f"{args.episodes} episode(s) from seed {args.seed}")
@@ -94,7 +101,7 @@ def main(argv=None) -> int:
         summary += f", mean normalized {np.mean(normalized):.1f} (D4RL reference {refs[0]:g} / {refs[1]:g})"
     print(summary)
     if args.video:
-        print(f"videos: {', '.join(str(p) for p in sorted(Path(args.video).glob('*.mp4')))}")
+        print(f"videos: {', '.join(str(p) for p in sorted(set(Path(args.video).glob('*.mp4')) - before))}")
     return 0
 
 

@@ -3,7 +3,7 @@
     python scripts/benchmark.py ... --out results/figure2 --save-agents runs/figure2/agents
     python scripts/export_pretrained.py --results results/figure2 --agents runs/figure2/agents \\
         --kinds medium-expert --methods futuredd dd --out pretrained
-    python scripts/enjoy.py pretrained/hopper-medium-expert-D2-futuredd --episodes 3
+    python scripts/enjoy.py pretrained/hopper-medium-expert-v1-D2-futuredd --episodes 3
 
 Each export is a saved FutureDD agent with the planning (EMA) weights alone
 (``FutureDD.save(..., inference_only=True)``: safetensors and JSON), so
@@ -20,7 +20,8 @@ from pathlib import Path
 
 from benchmarking.report import format_cell, load_results
 from benchmarking.runs import DIFFUSION_METHODS, RunSpec
-from offline_data.safe_io import write_json
+from offline_data.collect import KINDS
+from offline_data.safe_io import atomic_path, write_json
 from pomdp_envs.cli import HelpFormatter
 
 
@@ -49,6 +50,9 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
 
     shipped = {item["name"]: item for item in read_index(out)}
     cells = best_runs(records, kinds, methods, masks)
+    if not cells:  # a wrong folder or filter: rewriting the index from nothing would drop its notes
+        raise ValueError(f"no run of kinds {list(kinds)}, methods {list(methods)} and masks {list(masks)} in these "
+                         f"{len(records)} results: nothing to export")
     saved = {name for name, (record, _) in cells.items() if (agents / record["run_id"]).is_dir()}
     kept = {name for name, (record, _) in cells.items()
             if name in shipped and same_run(shipped[name], record) and (out / name / "agent.json").exists()}
@@ -57,10 +61,12 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
         raise FileNotFoundError(f"no saved agent under {agents} and no export in {out} for the best runs "
                                 + ", ".join(r["run_id"] for r in missing.values())
                                 + f": rerun them with --save-agents {agents} (or pass --allow-missing)")
+    loaded = {name: FutureDD.load(agents / cells[name][0]["run_id"]) for name in sorted(saved)}  # a corrupt one
+    # fails here, before any export is replaced
     index = [item for name, item in shipped.items() if name not in cells]  # other cells' exports stay
     for name, (record, scores) in cells.items():
         if name in saved:
-            FutureDD.load(agents / record["run_id"]).save(out / name, inference_only=True)
+            loaded[name].save(out / name, inference_only=True)
         if name in missing:
             if name in shipped and (out / name / "agent.json").exists():  # the best we have, said to be so
                 best = {"run_id": record["run_id"], "mean_normalized": record["scores"]["mean_normalized"]}
@@ -93,7 +99,8 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
         lines += ["", "The best seed's agent was not kept for these runs (rerun them with `scripts/benchmark.py "
                   "--save-agents`, then export again): " + ", ".join(
                       f"{r['run_id']} ({r['scores']['mean_normalized']:.1f})" for r in missing.values()) + "."]
-    (out / "README.md").write_text("\n".join(lines) + "\n")
+    with atomic_path(out / "README.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
     return index
 
 
@@ -113,15 +120,20 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--results", required=True, help="the benchmark's results folder")
     parser.add_argument("--agents", required=True, help="the benchmark's --save-agents folder")
-    parser.add_argument("--kinds", nargs="+", default=["medium-expert"])
+    parser.add_argument("--kinds", nargs="+", default=["medium-expert"], choices=KINDS)
     parser.add_argument("--methods", nargs="+", default=["futuredd", "dd"], choices=list(DIFFUSION_METHODS))
     parser.add_argument("--masks", nargs="+", default=["D2"], help="the masks whose cells are shipped")
     parser.add_argument("--out", default="pretrained")
     parser.add_argument("--allow-missing", action="store_true",
                         help="leave out (and name) cells whose best run's agent is neither saved nor exported")
     args = parser.parse_args(argv)
-    index = export(load_results(args.results), Path(args.agents), Path(args.out), args.kinds, args.methods,
-                   args.allow_missing, args.masks)
+    if not Path(args.results).is_dir():
+        parser.error(f"--results {args.results} is not a folder")
+    try:
+        index = export(load_results(args.results), Path(args.agents), Path(args.out), args.kinds, args.methods,
+                       args.allow_missing, args.masks)
+    except (FileNotFoundError, ValueError) as err:
+        parser.error(str(err))
     print(json.dumps(index, indent=2))
 
 

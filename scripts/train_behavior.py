@@ -6,9 +6,9 @@ checkpoints that datasets are collected from.
     python scripts/train_behavior.py export --task Hopper
     python scripts/train_behavior.py table      # the shipped checkpoints, as the README's table
     python scripts/train_behavior.py merge --task Hopper --rerun runs/behavior_fine   # denser early checkpoints
-    python scripts/train_behavior.py export --task Hopper --out runs/behavior_dense --run-name dense1k \
+    python scripts/train_behavior.py export --task Hopper --out runs/behavior_dense --run-name dense1k \\
         --replay-every 5000   # a retrain that cannot be merged: shipped beside the earlier run
-    python scripts/train_behavior.py export --task Walker2d --out runs/behavior_dense --run-name dense2k \
+    python scripts/train_behavior.py export --task Walker2d --out runs/behavior_dense --run-name dense2k \\
         --keep-expert         # a rerun as far as medium: its medium and medium-replay, the shipped expert
 
 ``train`` writes actors, manifest.json and a resumable state under
@@ -90,6 +90,8 @@ def export(args) -> None:
     regenerate every dataset and resume training."""
     run_dir = Path(args.out) / args.task
     records = read_manifest(run_dir / "manifest.json")
+    if not records:
+        raise SystemExit(f"no checkpoints in {run_dir / 'manifest.json'}: train the run first, or give its --out")
     kept = CheckpointRecord(**task_selection(args.task)["expert"]) if args.keep_expert else None
     chosen = select_checkpoints(records, args.replay_every, expert=kept)
     prefix = "" if args.run_name is None else f"{args.run_name}/"  # the shipped files' path under <task>/

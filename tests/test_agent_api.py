@@ -311,6 +311,9 @@ def test_save_refuses_to_delete_files_it_did_not_write(trained, tmp_path):
     trained.save(tmp_path / "agent")
     trained.save(tmp_path / "agent", inference_only=True)  # its own files: replaced
     assert sorted(os.listdir(tmp_path / "agent")) == sorted([AGENT_JSON, WEIGHTS])
+    umask = os.umask(0)
+    os.umask(umask)  # safetensors writes 0600; a saved agent is readable as any file is
+    assert {(p.stat().st_mode & 0o777) for p in (tmp_path / "agent").iterdir()} == {0o666 & ~umask}
 
 
 @pytest.mark.parametrize(

@@ -351,6 +351,9 @@ def test_load_masked_rejects_bad_input(root):
         load_masked("test/hopper/nan-v0", walker_mask)
     with pytest.raises(ValueError, match="ObservationMask"):
         load_masked("test/hopper/nan-v0", 3)
+    with pytest.raises(FileNotFoundError, match=r"pomdp/ datasets are not hosted: collect it with "
+                                                r"scripts/collect_datasets.py"):
+        load_masked("pomdp/hopper/nothing-v0")
 
 
 @pytest.mark.skipif(not HOSTED_ROOT or not (Path(HOSTED_ROOT) / "mujoco/hopper/medium-v0/data").exists(),

@@ -73,10 +73,13 @@ def test_enjoy_plays_a_baseline_with_capped_episodes_and_prints_scores(saved, ca
 
 
 def test_enjoy_refuses_an_env_the_model_was_not_trained_for(saved):
-    with pytest.raises(ValueError, match="observation space"):
+    """A message, not a traceback: SystemExit with the reason."""
+    with pytest.raises(SystemExit, match="observation space"):
         enjoy.main([str(saved / "futuredd"), "--env", "pomdp_envs/Hopper-P-v0", "--max-steps", "2"])
-    with pytest.raises(FileNotFoundError, match="not a saved model"):
+    with pytest.raises(SystemExit, match="not a saved model"):
         enjoy.main([str(saved), "--max-steps", "2"])
+    with pytest.raises(SystemExit, match="Did you mean: `Hopper-D2`"):
+        enjoy.main([str(saved / "futuredd"), "--env", "pomdp_envs/Hoper-D2-v0", "--max-steps", "2"])
 
 
 @pytest.mark.skipif(headless_backend() is None and not has_display(), reason=f"no OpenGL backend: {INSTALL_HINT}")

@@ -92,3 +92,16 @@ def test_only_the_chosen_masks_cells_are_shipped():
     records = [record("D2"), record("F")]
     assert list(export_pretrained.best_runs(records, ["medium-expert"], ["dd"])) == ["hopper-medium-expert-D2-dd"]
     assert len(export_pretrained.best_runs(records, ["medium-expert"], ["dd"], masks=("D2", "F"))) == 2
+
+
+def test_an_export_that_matches_no_run_is_an_error_and_rewrites_nothing(tmp_path, capsys):
+    out = tmp_path / "pretrained"
+    out.mkdir()
+    (out / "README.md").write_text("the earlier notes\n")
+    results = tmp_path / "results"
+    results.mkdir()
+    for argv in (["--results", str(results)], ["--results", str(tmp_path / "nope")]):
+        with pytest.raises(SystemExit):
+            export_pretrained.main([*argv, "--agents", str(tmp_path / "agents"), "--out", str(out)])
+        assert (out / "README.md").read_text() == "the earlier notes\n" and not (out / "index.json").exists()
+    assert "nothing to export" in capsys.readouterr().err
