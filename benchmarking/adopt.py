@@ -74,6 +74,14 @@ def adoptions(study_dir: str | Path, grid_dir: str | Path, seeds: list[int] | No
                                     "why": f"trained with --config {spec.config}, which the {spec.preset!r} preset "
                                            "has given since: the same config, so it is this grid run"}}
         found.append((path, grid_spec.result_path(grid_dir), adopted))
+    targets: dict[Path, list[Path]] = {}
+    for path, target, _ in found:
+        targets.setdefault(target, []).append(path)
+    twice = {target: paths for target, paths in targets.items() if len(paths) > 1}
+    if twice:  # two configs that the preset now gives alike: which one is the grid's run is not for us to pick
+        raise ValueError("these study runs would each be adopted as the same grid run: " + "; ".join(
+            f"{target}: {', '.join(map(str, paths))}" for target, paths in twice.items()) + " (pass --seeds, or "
+            "move all but one out of the study folder)")
     return found
 
 

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import warnings
 from collections import defaultdict
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +31,10 @@ def welch_p(values, baseline, alternative: str = "greater") -> float | None:
         return None
     from scipy.stats import ttest_ind
 
-    return float(ttest_ind(values, baseline, equal_var=False, alternative=alternative).pvalue)
+    with warnings.catch_warnings():  # constant samples: scipy warns, and gives NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = float(ttest_ind(values, baseline, equal_var=False, alternative=alternative).pvalue)
+    return p if np.isfinite(p) else None  # both samples constant: no variance to test against
 
 
 def format_p(p: float | None) -> str:
@@ -71,6 +76,7 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
     """Rows (datasets, by task then the paper's kind order), columns (methods in ``METHODS`` order, each one's
     plain runs before its config overrides'; see ``RunSpec.column``) and each cell's per-seed scores."""
     cells: dict[tuple[str, str], list[float]] = defaultdict(list)
+    cell_specs: dict[tuple[str, str], tuple[str, dict]] = {}  # a cell's first run, its spec less the seed
     row_keys: dict[str, tuple] = {}
     seen: set[str] = set()
     for record in records:
@@ -80,11 +86,21 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
             raise ValueError(f"the results hold {run.run_id} twice: one result per run, or a cell counts a seed "
                              f"twice")
         seen.add(run.run_id)
+        score = record["scores"]["mean_normalized"]
+        if score is None or not np.isfinite(score):
+            raise ValueError(f"{run.run_id} has the score {score}: a result's score must be a finite number")
         row = run.row
+        unseeded = {k: v for k, v in asdict(run).items() if k != "seed"}
+        first_id, first = cell_specs.setdefault((row, run.column), (run.run_id, unseeded))
+        differ = sorted(k for k in unseeded if unseeded[k] != first[k])
+        if differ:  # steps, episodes, preset or time limit: a cell's mean would mix budgets
+            raise ValueError(f"{run.run_id} and {first_id} share a cell but differ in "
+                             + ", ".join(f"{k} ({unseeded[k]} and {first[k]})" for k in differ)
+                             + ": one cell, one budget; put them in different results folders")
         row_keys[row] = (TASK_ORDER.get(spec["task"], len(TASK_ORDER)), spec["task"],
                          KIND_ORDER.get(spec["kind"], len(KIND_ORDER)), spec["kind"],
                          spec.get("dataset_version", 0), spec["mask"])
-        cells[(row, run.column)].append(record["scores"]["mean_normalized"])
+        cells[(row, run.column)].append(score)
     order = list(METHODS)
     methods = sorted({col for _, col in cells}, key=lambda col: (order.index(column_method(col)), col))
     return sorted(row_keys, key=row_keys.get), methods, cells

@@ -194,6 +194,8 @@ def run_one(spec: RunSpec, results_dir: str | Path, datasets_root: str | Path | 
     from benchmarking.methods import train_method
     from offline_data.minari_write import minari_root
 
+    if spec.result_path(results_dir).exists():  # a result is never replaced: it may be the only record of its run
+        raise FileExistsError(f"{spec.result_path(results_dir)} exists: remove it to run {spec.run_id} again")
     torch.set_num_threads(torch_threads)
     clock = _AttemptClock(spec.checkpoint_path(results_dir))
 

@@ -43,8 +43,10 @@ class SweepOutcome:
                 f"failed, {len(self.deferred)} not started (would end after the finish time)")
 
 
-#: What ``_run_safely`` returns in place of a traceback for a run it did not start.
+#: What ``_run_safely`` returns in place of a traceback for a run it did not start: one that would end too late,
+#: and one whose result was written since the sweep began (an adoption, or another sweep into the same folder).
 DEFERRED = "deferred"
+DONE_MEANWHILE = "done meanwhile"
 
 
 class _QueueReporter:
@@ -60,7 +62,10 @@ class _QueueReporter:
 def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads: int, commit: str | None,
                 model_dir: str | None = None, finish_by: float | None = None):
     """``(run id, None)`` when the run finished, its traceback when it failed, DEFERRED when it was not started
-    because it would end after ``finish_by`` (epoch seconds), judged when a worker reaches it."""
+    because it would end after ``finish_by`` (epoch seconds), judged when a worker reaches it, DONE_MEANWHILE when
+    its result appeared since the sweep began."""
+    if finished(spec, results_dir):
+        return spec.run_id, DONE_MEANWHILE
     if finish_by is not None and time.time() + (expected_seconds(spec, load_results(results_dir)) or 0) > finish_by:
         return spec.run_id, DEFERRED
     try:
@@ -303,6 +308,8 @@ class _Display:
             outcome.completed.append(run_id)
         elif error == DEFERRED:
             outcome.deferred.append(run_id)
+        elif error == DONE_MEANWHILE:
+            outcome.skipped.append(run_id)
         else:
             outcome.failed[run_id] = error
             self.progress.console.print(f"[red]run {run_id} failed[/red]:\n{error}")

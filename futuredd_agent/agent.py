@@ -382,7 +382,8 @@ class FutureDD:
             previous = torch.as_tensor(plans[idx], device=device) if method == "warm" else None
             planned, x0 = self.ema.plan(
                 torch.as_tensor(history[idx], device=device), torch.as_tensor(lengths[idx], device=device), target,
-                weight, _drawer([generators[i] for i in idx], device), method, k, previous)
+                weight, _drawer([generators[i] for i in idx], device), method, k, previous,
+                shift=torch.as_tensor(full[idx], device=device))  # a window that moved on: its plan, one row on
             actions[idx], plans[idx] = planned.cpu().numpy(), x0.cpu().numpy()
         actions = self.action_normalizer.unnormalize(actions.clip(-1, 1))
         actions = np.clip(actions, self.action_space.low, self.action_space.high).astype(self.action_space.dtype)

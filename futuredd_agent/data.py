@@ -222,6 +222,8 @@ class WindowSampler:
             "row_padding": rows < 0,
             "action_valid": action_valid,
             "row_returns": self.rtg[index] * row_valid,
+            # the return-to-go from the current row (history - 1), not the window's first: planning's target is the
+            # return from now on, and the window's first rows are the past
             "returns": self.rtg[index[:, cfg.history - 1]][:, None],
         }
         if cfg.prior_history:  # the k observations before the window: its first rows' past (the first row, repeated,

@@ -51,7 +51,8 @@ class GaussianDiffusion(nn.Module):
             "posterior_mean_x0": betas * np.sqrt(alphas_cumprod_prev) / (1 - alphas_cumprod),
             "posterior_mean_xk": (1 - alphas_cumprod_prev) * np.sqrt(1 - betas) / (1 - alphas_cumprod),
         }
-        # The first posterior variance is 0: use the next one for its log, as Diffuser does.
+        # The first posterior variance is 0: use the next one for its log (improved DDPM's choice; Diffuser clips
+        # at 1e-20 instead). No matter which: step 0 adds no noise.
         constants["posterior_log_variance"][0] = constants["posterior_log_variance"][1]
         for name, value in constants.items():
             self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32), persistent=False)

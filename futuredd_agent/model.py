@@ -213,15 +213,18 @@ class FutureDDModel(nn.Module):
 
     @torch.no_grad()
     def plan(self, history: torch.Tensor, lengths: torch.Tensor, target_return: float, guidance_weight: float,
-             draw: Draw, sampler: str, steps: int, previous: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, torch.Tensor]:
+             draw: Draw, sampler: str, steps: int, previous: torch.Tensor | None = None,
+             shift: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Algorithm 1, lines 9-16, for a batch of envs: (actions (n, act_dim), the denoised plans x_0).
 
         ``history`` (n, history, state_dim) holds each env's past s rows, its
         first ``lengths[i]`` valid. They are in-painted at rows 0..len-1, so the
         current step is row len-1, and the action is f(x_0[len-1], x_0[len]).
         ``sampler="warm"`` starts from ``previous``, each env's last plan
-        shifted by one row, re-noised to step ``steps`` and denoised in ``steps``.
+        shifted by one row, re-noised to step ``steps`` and denoised in ``steps``;
+        ``shift`` (n,) says which envs' plans to shift: those whose window moved
+        on, not those whose history was still filling (``start_padding="none"``),
+        whose window still starts at the episode's first step (default: all).
         """
         cfg = self.config
         n, device = history.shape[0], history.device
@@ -246,7 +249,7 @@ class FutureDDModel(nn.Module):
             return guided_epsilon(eps[:n], eps[n:], guidance_weight)
 
         with conv_backend_for(2 * n * cfg.horizon, device):
-            x0 = self._sample(denoise, shape, inpaint, clip, draw, sampler, steps, previous)
+            x0 = self._sample(denoise, shape, inpaint, clip, draw, sampler, steps, previous, shift)
         return self.plan_actions(x0, lengths), x0
 
     def plan_actions(self, x0: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
@@ -262,12 +265,14 @@ class FutureDDModel(nn.Module):
         real = torch.arange(history + 1, device=x0.device)[None] < lengths[:, None]
         return self.inverse_actions(x0[:, : history + 1], real)[rows, lengths - 1]
 
-    def _sample(self, denoise, shape, inpaint, clip, draw, sampler, steps, previous):
+    def _sample(self, denoise, shape, inpaint, clip, draw, sampler, steps, previous, shift=None):
         cfg, diffusion = self.config, self.diffusion
         if sampler == "warm":
             if previous is None:
                 raise ValueError("sampler='warm' needs the previous plans")
             shifted = torch.cat([previous[:, 1:], previous[:, -1:]], dim=1)
+            if shift is not None:
+                shifted = torch.where(shift[:, None, None], shifted, previous)
             x0 = diffusion.ddpm(denoise, shifted, steps, inpaint, clip, cfg.temperature, draw)
         elif sampler == "ddpm":
             x0 = diffusion.ddpm(denoise, None, steps, inpaint, clip, cfg.temperature, draw, shape)

@@ -71,6 +71,18 @@ def test_a_preset_change_retires_the_stale_runs_and_adopts_the_study_runs_it_now
     assert adopt.adoptions(study, grid) == []  # adopted once; beta=0.5 is no grid run
 
 
+def test_two_study_configs_that_the_preset_gives_alike_are_not_adopted_as_one_run(folders, tmp_path, monkeypatch):
+    grid, study, _, _ = folders
+    beta = make_config("cpu").beta  # the preset's own value: a second config the changed preset gives too
+    write_run(study, "dd", 2, config=f"{CHANGE},beta={beta}", score=99.0)
+    change_the_preset(monkeypatch)
+    adopt.retire(grid, tmp_path / "retired")
+    with pytest.raises(ValueError, match=r"same grid run: .*hopper-medium-D2/dd/seed2.json"):
+        adopt.adoptions(study, grid)
+    assert [target.name for _, target, _ in adopt.adoptions(study, grid, seeds=[0, 1])] == ["seed0.json",
+                                                                                          "seed1.json"]
+
+
 def test_retiring_into_a_folder_that_holds_those_runs_moves_nothing(folders, tmp_path, monkeypatch):
     grid, _, old_dd, _ = folders
     change_the_preset(monkeypatch)

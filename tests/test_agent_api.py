@@ -133,9 +133,9 @@ def test_per_call_overrides_reach_the_planner(trained, monkeypatch):
     calls = []
     plan = trained.ema.plan
 
-    def spy(history, lengths, target, weight, draw, sampler, steps, previous=None):
+    def spy(history, lengths, target, weight, draw, sampler, steps, previous=None, shift=None):
         calls.append((target, weight, sampler, steps))
-        return plan(history, lengths, target, weight, draw, sampler, steps, previous)
+        return plan(history, lengths, target, weight, draw, sampler, steps, previous, shift)
 
     monkeypatch.setattr(trained.ema, "plan", spy)
     fresh = [True]  # each call plans a new episode's first step, on purpose
@@ -573,3 +573,23 @@ def test_a_reader_that_recovers_mid_swap_does_not_break_the_writer(trained, tmp_
     monkeypatch.undo()
     assert json.loads((tmp_path / "agent" / AGENT_JSON).read_text())["inference_only"] is True
     assert not (tmp_path / ".agent.old").exists()
+
+
+@pytest.mark.parametrize("start_padding, shifts", [("none", [False, True, True]), ("first", [True, True, True])])
+def test_a_warm_start_shifts_the_last_plan_only_once_the_window_has_moved_on(episodes, start_padding, shifts):
+    """While a history of 2 rows fills (start_padding="none"), the window still starts at the episode's first step,
+    so the last plan's rows are this plan's rows: shifting them would seed each row with the next step's state."""
+    agent = tiny_agent(start_padding=start_padding).learn(episodes, total_steps=2, progress_bar=False)
+    plan, seen = agent.ema.plan, []
+
+    def recording(*args, shift):
+        if args[5] == "warm":
+            seen.append(shift.tolist())
+        return plan(*args, shift=shift)
+
+    agent.ema.plan = recording
+    state, obs = None, np.linspace(-0.2, 0.2, 9)
+    for step in range(4):  # the first plans in full (warm_first); the next three warm-start
+        _, state = agent.predict(obs + 0.01 * step, state=state, episode_start=[step == 0], sampler="warm",
+                                 sampling_steps=2)
+    assert seen == [[s] for s in shifts]

@@ -272,6 +272,23 @@ def test_planned_trajectories_stay_in_the_clipped_range():
     assert planned[..., 3:].abs().max() <= config.latent_clip + 1e-4
 
 
+def test_a_warm_start_seeds_each_env_with_its_last_plan_shifted_only_where_asked(monkeypatch):
+    config = make_config("cpu", horizon=4, history=2)
+    model = FutureDDModel(3, 2, config).eval()
+    previous = torch.arange(4.0)[None, :, None].expand(2, 4, model.state_dim).clone()  # row r holds r
+    starts = []
+
+    def capture(denoise, start, *args):
+        starts.append(start)
+        return start
+
+    monkeypatch.setattr(model.diffusion, "ddpm", capture)
+    model.plan(previous[:, :2], torch.tensor([2, 2]), 0.9, 1.2, _draw(), "warm", 2, previous,
+               torch.tensor([True, False]))
+    assert starts[0][0, :, 0].tolist() == [1.0, 2.0, 3.0, 3.0]  # one row on, the last row repeated
+    assert starts[0][1, :, 0].tolist() == [0.0, 1.0, 2.0, 3.0]  # its window has not moved: as it was
+
+
 def test_preset_differences_list_every_field_where_cpu_departs_from_paper():
     from futuredd_agent.config import preset_differences
 

@@ -124,6 +124,19 @@ def test_finish_time_reads_a_clock_time_within_12_hours_and_an_iso_time_as_given
         sweep.finish_time("5pm")
 
 
+def test_a_result_written_after_the_sweep_began_is_neither_retrained_nor_replaced(tiny_hopper, tmp_path):
+    _, _, root = tiny_hopper
+    spec = _specs(("bc",))[0]
+    first = run_one(spec, tmp_path, root)
+    mtime = spec.result_path(tmp_path).stat().st_mtime_ns
+    with pytest.raises(FileExistsError, match=f"remove it to run {spec.run_id} again"):
+        run_one(spec, tmp_path, root)
+    # a worker that reaches a run finished since the sweep listed it (another sweep, an adoption) skips it
+    assert sweep._run_safely(spec, str(tmp_path), root, queue.Queue(), 1, None) == (spec.run_id,
+                                                                                   sweep.DONE_MEANWHILE)
+    assert spec.result_path(tmp_path).stat().st_mtime_ns == mtime and first["run_id"] == spec.run_id
+
+
 def test_a_failed_run_is_reported_and_the_others_finish(tiny_hopper, tmp_path):
     _, _, root = tiny_hopper
     good = _specs(("bc",))[0]

@@ -83,3 +83,13 @@ def test_the_pomdp_gap_and_the_share_each_method_closes():
     assert pomdp_gap_table(single).splitlines()[2] == "| hopper-medium | 55.0 (n=1) | 20.0 ± 7.1 | 35.0 | – | – | – |"
     with pytest.raises(ValueError, match="under both F and D2"):
         pomdp_gap_table(records[2:])
+
+
+def test_a_cell_of_two_budgets_or_a_non_finite_score_is_refused_and_constant_samples_have_no_p():
+    longer = _record("dd", "medium", 1, 12.0)
+    longer["spec"]["steps"] = 2
+    with pytest.raises(ValueError, match=r"share a cell but differ in steps \(2 and 1\)"):
+        markdown_table([_record("dd", "medium", 0, 10.0), longer])
+    with pytest.raises(ValueError, match="has the score nan"):
+        markdown_table([_record("dd", "medium", 0, float("nan")), _record("bc", "medium", 0, 1.0)])
+    assert welch_p([1.0, 1.0], [1.0, 1.0]) is None  # scipy gives NaN: no variance to test against
