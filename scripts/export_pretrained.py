@@ -40,7 +40,7 @@ def best_runs(records: list[dict], kinds, methods, masks=("D2",)) -> dict[str, t
 
 
 def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_missing: bool = False,
-           masks=("D2",)) -> list[dict]:
+           masks=("D2",), results: str | None = None) -> list[dict]:
     """Export each cell's best seed into ``out``. An export already there of the same run (id, commit and score)
     is kept when its agent is no longer saved (``agents`` is a scratch folder a session may lose; ``out`` is
     committed), so a sweep that spans sessions can export as its runs land. A cell whose best run is neither saved
@@ -78,13 +78,14 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
                       "gradient_steps": record["spec"]["steps"], "env_id": f"pomdp_envs/{record['spec']['task']}-"
                                                                           f"{record['spec']['mask']}-v0",
                       "mean_normalized": record["scores"]["mean_normalized"], "seed_scores": scores,
-                      "git_commit": record.get("git_commit")})
+                      "git_commit": record.get("git_commit"),
+                      **({"results": results} if results else {})})  # a run id names a run within its folder
     index.sort(key=lambda item: item["name"])
     write_json(out / "index.json", index)
     lines = ["# Pretrained agents", "", "The best seed of each cell, planning (EMA) weights only. Play one with "
              "`python scripts/enjoy.py pretrained/<name>`.", "",
-             "| name | env | gradient steps | seed | normalized score | all seeds (mean ± std) | commit |",
-             "|---|---|---|---|---|---|---|"]
+             "| name | env | gradient steps | seed | normalized score | all seeds (mean ± std) | commit | results |",
+             "|---|---|---|---|---|---|---|---|"]
     for item in index:
         s = item["seed_scores"]
         note = ""
@@ -94,7 +95,8 @@ def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_m
                     + ("" if item.get("in_results", True) else "; this export's run is not in these results, and "
                        "'all seeds' are the current cell's") + ")")
         lines.append(f"| {item['name']} | {item['env_id']} | {item['gradient_steps']} | {item['seed']}{note} | "
-                     f"{item['mean_normalized']:.1f} | {format_cell(s, count=True)} | {item['git_commit']} |")
+                     f"{item['mean_normalized']:.1f} | {format_cell(s, count=True)} | {item['git_commit']} | "
+                     f"{item.get('results', '–')} |")
     if missing:
         lines += ["", "The best seed's agent was not kept for these runs (rerun them with `scripts/benchmark.py "
                   "--save-agents`, then export again): " + ", ".join(
@@ -131,7 +133,7 @@ def main(argv=None) -> None:
         parser.error(f"--results {args.results} is not a folder")
     try:
         index = export(load_results(args.results), Path(args.agents), Path(args.out), args.kinds, args.methods,
-                       args.allow_missing, args.masks)
+                       args.allow_missing, args.masks, results=Path(args.results).as_posix())
     except (FileNotFoundError, ValueError) as err:
         parser.error(str(err))
     print(json.dumps(index, indent=2))

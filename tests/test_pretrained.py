@@ -31,7 +31,8 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
     records = {r["spec"]["seed"]: r for r in load_results(results)}
     assert all((agents / r["run_id"] / "agent.json").exists() for r in records.values())
 
-    index = export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"])
+    index = export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"], results="results/x")
+    assert index[0]["results"] == "results/x"  # the folder its run id names a run in
     best = max(records, key=lambda s: (records[s]["scores"]["mean_normalized"], -s))
     assert [item["name"] for item in index] == ["hopper-medium-D2-dd"] and index[0]["seed"] == best
     assert json.loads((out / "index.json").read_text()) == index
@@ -48,7 +49,8 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
     # A later session has lost the agents folder: the shipped export of the same run is kept.
     shutil.rmtree(agents)
     weights = (shipped / "weights.safetensors").read_bytes()
-    assert export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"]) == index
+    assert export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"],
+                                    results="results/x") == index
     assert (shipped / "weights.safetensors").read_bytes() == weights
 
     # A better seed lands without its agent: an error that writes nothing, or with allow_missing the earlier
