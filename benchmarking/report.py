@@ -129,6 +129,18 @@ def mixed_collections(records: list[dict]) -> dict[str, list[str]]:
     return _mixed(records, "collection_sha256", lambda spec: spec.dataset)
 
 
+def unchecked_collections(records: list[dict], full: str = "F") -> dict[str, int]:
+    """Datasets with runs on the full state whose runs, under any mask, include some that recorded no collection
+    fingerprint (written before it was), with their count: ``mixed_collections`` cannot vouch for their gap."""
+    gap_datasets = {RunSpec(**r["spec"]).dataset for r in records if r["spec"]["mask"] == full}
+    missing: dict[str, int] = defaultdict(int)
+    for record in records:
+        spec = RunSpec(**record["spec"])
+        if spec.dataset in gap_datasets and not (record.get("dataset") or {}).get("collection_sha256"):
+            missing[spec.dataset] += 1
+    return dict(sorted(missing.items()))
+
+
 #: The comparison the table marks: FutureDD's cell gets a dagger where it beats DD's with p < SIGNIFICANCE.
 MARKED = ("futuredd", "dd")
 SIGNIFICANCE = 0.05
@@ -281,6 +293,12 @@ def render_results(out: str | Path) -> str:
             parts.append("**Warning: runs of these datasets trained on different collections** (under F and D2 "
                          "alike; `dataset.collection_sha256`): " + "; ".join(
                              f"{name}: {', '.join(d[:12] for d in digests)}" for name, digests in collections.items()))
+        unchecked = unchecked_collections(records)
+        if unchecked:
+            parts.append("Collections unchecked: these datasets' runs include some that recorded no "
+                         "`dataset.collection_sha256` (written before it was), so whether F and D2 trained on the "
+                         "same episodes is not known: " + ", ".join(f"{name} ({n} runs)"
+                                                                    for name, n in unchecked.items()))
     with atomic_path(out / "table.md") as tmp:
         tmp.write_text("\n\n".join(parts) + "\n")
     tasks = sorted({r["spec"]["task"] for r in records})

@@ -16,7 +16,13 @@ from scripts_module import load_script
 from stable_baselines3.common.callbacks import BaseCallback
 
 from benchmarking import sweep
-from benchmarking.report import load_results, markdown_table, mixed_collections, mixed_datasets
+from benchmarking.report import (
+    load_results,
+    markdown_table,
+    mixed_collections,
+    mixed_datasets,
+    unchecked_collections,
+)
 from benchmarking.runs import ONLINE, REPO_ROOT, RunSpec, finished, git_commit, run_one
 from benchmarking.sweep import run_sweep
 
@@ -213,6 +219,9 @@ def test_a_collection_fingerprint_is_the_same_under_every_mask_and_names_dataset
     records = [record("F", "a" * 64), record("D2", "b" * 64), record("F", "c" * 64, "Walker2d"),
                record("D2", "c" * 64, "Walker2d"), record("D2", None, "HalfCheetah")]
     assert mixed_collections(records) == {"hopper-medium": ["a" * 64, "b" * 64]}
+    # HalfCheetah has no F run (no gap to vouch for); a Walker2d run without the field leaves its gap unchecked
+    assert unchecked_collections(records) == {}
+    assert unchecked_collections([*records, record("D2", None, "Walker2d")]) == {"walker2d-medium": 1}
 
 
 def test_table_bolds_the_best_mean_and_reports_mean_and_std_over_seeds():
