@@ -351,6 +351,9 @@ class FutureDD:
         sampler, steps = self._check_sampler(self.sampler if sampler is None else sampler,
                                              self.sampling_steps if sampling_steps is None else sampling_steps)
         weight = self.guidance_weight if guidance_weight is None else guidance_weight
+        if not (np.isfinite(target) and np.isfinite(weight) and weight >= 0):  # NaN would plan NaN actions
+            raise ValueError(f"target_return must be finite and guidance_weight finite and >= 0; got {target}, "
+                             f"{weight}")
         generators = [_call_generator(seeds[i], calls[i]) for i in range(n)]
         device = self.device
         with torch.no_grad():

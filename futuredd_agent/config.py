@@ -7,6 +7,9 @@ Decision Diffuser and FutureDD w/oR are not separate classes: they are
 from __future__ import annotations
 
 import json
+import math
+import numbers
+import re
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
@@ -121,7 +124,12 @@ class FutureDDConfig:
     checkpoint_every: int = 1000
 
     def __post_init__(self):
+        self._check_types()
         problems = []
+        floats = {f.name: getattr(self, f.name) for f in fields(self) if f.type.startswith("float")}
+        not_finite = [name for name, value in floats.items() if value is not None and not math.isfinite(value)]
+        if not_finite:
+            problems.append(f"need finite numbers: {', '.join(not_finite)}")
         if self.plan_latent not in ("mean", "sample"):
             problems.append(f"plan_latent must be 'mean' or 'sample', not {self.plan_latent!r}")
         if self.obs_normalization not in OBS_NORMALIZATIONS:
@@ -169,12 +177,49 @@ class FutureDDConfig:
                             f"history rows' past; got {self.inverse_history}")
         if not 0.0 <= self.condition_dropout < 1.0:
             problems.append(f"condition_dropout must be in [0, 1), not {self.condition_dropout}")
-        if self.encoder_embed % self.encoder_heads:
+        sizes = ("diffusion_steps", "unet_dim", "encoder_embed", "encoder_heads", "encoder_layers", "prior_hidden",
+                 "value_hidden", "inverse_hidden", "batch_size", "ema_every", "checkpoint_every")
+        small = [f"{name}={getattr(self, name)}" for name in sizes if getattr(self, name) < 1]
+        if small or self.diffusion_steps < 2:
+            problems.append(f"need diffusion_steps >= 2 and every size and interval >= 1; got {', '.join(small) or ''}"
+                            f"{'' if self.diffusion_steps >= 2 else f' diffusion_steps={self.diffusion_steps}'}")
+        elif self.encoder_embed % self.encoder_heads:
             problems.append(f"encoder_embed {self.encoder_embed} must be divisible by encoder_heads")
-        if self.batch_size < 1 or self.learning_rate <= 0 or self.returns_scale <= 0 or self.checkpoint_every < 1:
-            problems.append("batch_size, learning_rate, returns_scale and checkpoint_every must be positive")
+        positive = ("learning_rate", "returns_scale", "grad_clip", "latent_clip")
+        at_least_zero = ("beta", "guidance_weight", "temperature", "lambda_diff", "lambda_inv", "ema_start")
+        bad = [f"{name} > 0" for name in positive if not getattr(self, name) > 0]
+        bad += [f"{name} >= 0" for name in at_least_zero if not getattr(self, name) >= 0]
+        if not 0 <= self.ema_decay <= 1 or not 0 < self.discount <= 1 or not 0 <= self.encoder_dropout < 1:
+            bad.append("0 <= ema_decay <= 1, 0 < discount <= 1 and 0 <= encoder_dropout < 1")
+        if not self.log_std_min < self.log_std_max:
+            bad.append("log_std_min < log_std_max")
+        if bad:
+            problems.append("need " + ", ".join(bad))
+        if self.prior_refit_steps and not self.uses_latent:
+            problems.append("prior_refit_steps refits a prior, which a config without a latent (latent_dim=0, DD) "
+                            "does not have")
         if problems:
             raise ValueError("invalid FutureDD config: " + "; ".join(problems))
+
+    def _check_types(self) -> None:
+        """Each field of its annotated kind (an int is no bool; ``unet_mults`` a tuple of positive ints, a list
+        taken as one), before any check compares them: "beta=abc" would fail deep in training otherwise."""
+        wrong = []
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "tuple[int, ...]":
+                if isinstance(value, list):
+                    value = tuple(value)
+                    object.__setattr__(self, f.name, value)
+                if not (isinstance(value, tuple) and value and all(_is_kind(v, "int") and v >= 1 for v in value)):
+                    wrong.append(f"{f.name} must be a non-empty tuple of positive ints, not {value!r}")
+                continue
+            kind, optional = f.type.removesuffix(" | None"), f.type.endswith(" | None")
+            if not (optional and value is None) and not _is_kind(value, kind):
+                wrong.append(f"{f.name} must be {'an' if kind == 'int' else 'a'} {kind}"
+                             f"{' or None' if optional else ''}, not {value!r}")
+        if wrong:
+            raise ValueError("invalid FutureDD config: " + "; ".join(wrong))
 
     @property
     def uses_latent(self) -> bool:
@@ -203,6 +248,19 @@ class FutureDDConfig:
         if "unet_mults" in data:
             data["unet_mults"] = tuple(data["unet_mults"])
         return cls(**data)
+
+
+def _is_kind(value: Any, kind: str) -> bool:
+    """Whether ``value`` is of an annotation's kind: "int" (not a bool), "float" (an int too), "bool" or "str"."""
+    if kind == "bool":
+        return isinstance(value, bool)
+    if isinstance(value, bool):
+        return False
+    if kind == "int":
+        return isinstance(value, numbers.Integral)
+    if kind == "float":
+        return isinstance(value, numbers.Real)
+    return isinstance(value, str) if kind == "str" else True
 
 
 #: The fields that only the prior reads: ``FutureDD.refit_prior`` may fit a trained agent's prior under other values.
@@ -242,15 +300,20 @@ def make_config(preset: str | FutureDDConfig = "cpu", variant: str = "futuredd",
     unknown = set(overrides) - {f.name for f in fields(FutureDDConfig)}
     if unknown:
         raise ValueError(f"unknown FutureDD config keys {sorted(unknown)}")
+    conflicts = {k: v for k, v in overrides.items() if k in VARIANTS[variant] and v != VARIANTS[variant][k]}
+    if conflicts:  # load applies the variant again: such an agent would train and save, and then fail to load
+        raise ValueError(f"variant {variant!r} fixes {VARIANTS[variant]}; the overrides {conflicts} contradict it "
+                         f"(use the variant whose config that is)")
     return replace(base, **{**VARIANTS[variant], **overrides})
 
 
 def parse_overrides(pairs: str | Sequence[str]) -> dict[str, Any]:
     """Config overrides from text: ``"a=1,b=obs"`` or ``["a=1", "b=obs"]`` -> ``{"a": 1, "b": "obs"}``.
 
-    Each value is read as JSON where it parses (numbers, booleans, lists), else taken as a string.
+    Each value is read as JSON where it parses (numbers, booleans, lists), else taken as a string; a comma splits
+    pairs only where a ``key=`` follows, so ``"unet_mults=[1,2],beta=0.1"`` holds a list.
     """
-    items = pairs.split(",") if isinstance(pairs, str) else list(pairs)
+    items = re.split(r",(?=\s*[A-Za-z_]\w*\s*=)", pairs) if isinstance(pairs, str) else list(pairs)
     overrides: dict[str, Any] = {}
     for item in filter(None, (part.strip() for part in items)):
         key, sep, value = item.partition("=")

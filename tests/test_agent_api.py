@@ -332,6 +332,12 @@ def test_predict_rejects_bad_observations(trained, observation, message):
         trained.predict(observation)
 
 
+def test_predict_rejects_a_non_finite_target_or_a_negative_guidance_weight(trained):
+    for overrides in ({"target_return": float("nan")}, {"guidance_weight": -1.0}, {"guidance_weight": np.inf}):
+        with pytest.raises(ValueError, match="target_return must be finite"):
+            trained.predict(np.zeros(9), episode_start=[True], **overrides)
+
+
 def test_predict_rejects_a_state_of_another_batch(trained):
     _, state = trained.predict(np.zeros((2, 9)))
     with pytest.raises(ValueError, match=r"state.history must have shape \(3, "):

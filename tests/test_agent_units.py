@@ -1,6 +1,7 @@
 """FutureDD's parts: KL, guidance, schedule, in-painting, windows and presets."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ from scripts_module import load_script
 from torch.distributions import Normal, kl_divergence
 
 from futuredd_agent import PRESETS, VARIANTS, make_config
-from futuredd_agent.config import FutureDDConfig
+from futuredd_agent.config import FutureDDConfig, parse_overrides
 from futuredd_agent.data import (
     OBS_NORMALIZERS,
     CDFNormalizer,
@@ -428,3 +429,36 @@ def test_the_speed_benchmark_records_each_training_round_so_load_noise_is_visibl
     with pytest.raises(SystemExit):
         BENCH_AGENT.main(["--presets", "cpu", "--rounds", "0", "--out", str(tmp_path / "b.json")])
     assert not (tmp_path / "b.json").exists()
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"beta": "abc"}, "beta must be a float, not 'abc'"),
+    ({"history": 2.5}, "history must be an int, not 2.5"),
+    ({"history": True}, "history must be an int, not True"),
+    ({"clip_denoised": "no"}, "clip_denoised must be a bool"),
+    ({"unet_mults": ()}, "non-empty tuple of positive ints"),
+    ({"ema_every": 0}, "got ema_every=0"),
+    ({"encoder_heads": 0}, "got encoder_heads=0"),
+    ({"diffusion_steps": 1, "ddim_steps": 1, "warm_steps": 1}, "diffusion_steps >= 2"),
+    ({"grad_clip": -1.0}, "grad_clip > 0"),
+    ({"ema_decay": 1.5}, "0 <= ema_decay <= 1"),
+    ({"beta": float("nan")}, "need finite numbers: beta"),
+    ({"learning_rate": float("inf")}, "need finite numbers: learning_rate"),
+    ({"log_std_min": 3.0}, "log_std_min < log_std_max"),
+])
+def test_a_bad_config_is_refused_at_construction_saying_what_was_expected(overrides, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        make_config("cpu", **overrides)
+
+
+def test_a_variants_own_field_cannot_be_overridden_and_lists_parse_from_text():
+    with pytest.raises(ValueError, match=r"variant 'dd' fixes \{'latent_dim': 0\}"):
+        make_config("cpu", "dd", latent_dim=8)  # trained and saved, it would not load: load applies the variant
+    with pytest.raises(ValueError, match="prior_refit_steps refits a prior"):
+        make_config("cpu", "dd", prior_refit_steps=5)
+    overrides = parse_overrides("unet_mults=[1,2],beta=0.05,latent_inpaint=obs")
+    assert overrides == {"unet_mults": [1, 2], "beta": 0.05, "latent_inpaint": "obs"}
+    config = make_config("cpu", **overrides)
+    assert config.unet_mults == (1, 2) and config == make_config("cpu", unet_mults=(1, 2), beta=0.05,
+                                                                 latent_inpaint="obs")  # a list is a tuple
+    assert all(make_config(p, v) for p in PRESETS for v in VARIANTS)
