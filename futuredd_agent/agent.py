@@ -483,7 +483,7 @@ class FutureDD:
 
                 mask = ObservationMask.from_dict(meta["mask"])
             variant, seed, num_timesteps = meta["variant"], meta["seed"], int(meta["num_timesteps"])
-            noise_seed = int(meta.get("noise_seed", seed))  # saved before set_random_seed was: the seed's
+            noise_seed = int(meta.get("noise_seed", seed))  # a file from before noise_seed was saved: the seed's
             inference = {name: value for name, value in meta.get("inference", {}).items()
                          if name in INFERENCE_SETTINGS}
             for name in ("target_return", "guidance_weight"):

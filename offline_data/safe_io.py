@@ -10,19 +10,15 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
-def _default_permissions(path: Path) -> None:
-    """Give the files under ``path`` the mode that ``open`` would (0666 less the umask): safetensors writes
-    0600, which leaves a shared checkpoint or a shipped agent unreadable to other users and containers."""
+def _settle(path: Path) -> None:
+    """Before the rename: give the files under ``path`` (a file or a directory) the mode ``open`` would (0666 less
+    the umask; safetensors writes 0600, which leaves a shared checkpoint or a shipped agent unreadable to others),
+    and flush them and the directory to the disk (a rename is atomic, but without this a power cut can leave the
+    new name on empty or partial data)."""
     umask = os.umask(0)
     os.umask(umask)
     for file in [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]:
         os.chmod(file, 0o666 & ~umask)
-
-
-def _fsync(path: Path) -> None:
-    """Flush a file, or every file under a directory, and the directory itself to the disk: a rename is atomic,
-    but without this a power cut can leave the new name on empty or partial data."""
-    for file in [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]:
         with open(file, "rb") as handle:
             os.fsync(handle.fileno())
     _fsync_dir(path if path.is_dir() else path.parent)
@@ -63,8 +59,7 @@ def atomic_path(path: str | os.PathLike):
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)) / path.name
     try:
         yield tmp
-        _default_permissions(tmp)
-        _fsync(tmp)
+        _settle(tmp)
         if tmp.is_dir() and recover(path).is_dir():
             foreign = sorted(set(os.listdir(path)) - set(os.listdir(tmp)))
             if foreign:
