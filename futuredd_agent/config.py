@@ -61,10 +61,10 @@ class FutureDDConfig:
     # n > 0: when training ends, a fresh prior is fitted for n steps on the frozen planning (EMA) encoder's q
     # (as TAP and LDCQ fit theirs on a trained encoder), replacing the jointly trained one, which chased a moving q.
     prior_refit_steps: int = 0
-    # How planning gets z_t from the prior. "mean": its mean when predict is deterministic (DESIGN.md), a sample
-    # otherwise. "sample": always a sample, from the episode's seeded noise stream, as the paper's text has it ("the
-    # prior future sampled from the prior model") and as training in-paints samples of q: with a broad q, the mean
-    # (a zero vector when q is N(0, I)) is a history z the denoiser never saw.
+    # How planning gets z_t from the prior. "mean": its mean when predict is deterministic (the team's design
+    # notes), a sample otherwise. "sample": always a sample, from the episode's seeded noise stream, as the paper's
+    # text has it ("the prior future sampled from the prior model") and as training in-paints samples of q: with a
+    # broad q, the mean (a zero vector when q is N(0, I)) is a history z the denoiser never saw.
     plan_latent: str = "mean"
     # Sample and select (PDT, Dichotomy of Control): N prior samples of z_t, the best by a return head g(o, z).
     select_samples: int = 0
@@ -267,7 +267,7 @@ def _is_kind(value: Any, kind: str) -> bool:
 PRIOR_FIELDS = ("prior_condition", "prior_hidden", "prior_layers", "prior_history", "prior_refit_steps")
 
 
-#: ``paper``: Decision Diffuser's released defaults (REFERENCE.md) plus PDT's encoder.
+#: ``paper``: Decision Diffuser's released defaults plus PDT's encoder.
 #: ``cpu``: small enough to train on one dataset in minutes on 2 cores (tuned by measurement).
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(

@@ -23,7 +23,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import pomdp_envs
-from futuredd_agent import FutureDD
+from futuredd_agent import FutureDD, make_config
 from futuredd_agent.checkpoint import AGENT_JSON, FORMAT_VERSION, TRAINER_JSON, TRAINER_WEIGHTS, WEIGHTS
 
 HERE = Path(__file__).parent
@@ -210,7 +210,9 @@ def test_agent_level_inference_settings_survive_save_and_load(episodes, tmp_path
 
 def test_an_agent_saved_before_the_planning_fields_existed_loads_with_both_off(trained, tmp_path):
     """It was trained without start padding and planned with the prior's mean: loading must keep it so."""
-    assert (trained.config.start_padding, trained.config.plan_latent) == ("first", "sample")  # the cpu preset's
+    cpu = make_config("cpu")
+    assert (trained.config.start_padding, trained.config.plan_latent) == (cpu.start_padding, cpu.plan_latent)
+    assert (cpu.start_padding, cpu.plan_latent) != ("none", "mean")  # the fields' old behaviour, which load restores
     trained.save(tmp_path / "agent")
     path = tmp_path / "agent" / AGENT_JSON
     meta = json.loads(path.read_text())

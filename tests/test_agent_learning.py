@@ -4,8 +4,10 @@ is clearly above a uniform-random policy's on the same masked env and seeds.
 The short CI run learns from rollouts of the first shipped behaviour checkpoint
 (20k SAC steps; its episodes return about 213 and last about 100 steps), which
 later training never changes. Measured here: over these 5 seeds and a 100-step
-limit the random policy returned 28 and FutureDD-cpu after 600 steps 193. The
-threshold, 3x random, sits far from both.
+limit the random policy returned 28 and FutureDD-cpu after 600 steps 193. Beating
+random is not enough: Hopper pays 1 a step for staying up, so the constant zero
+action returns 98 here (3x random is 84). The bar is 70% of the data's return
+(about 149), above the zero action and far below the agent.
 
 The slow run learns from the shipped ``medium`` checkpoint (about a third of the
 expert) for longer; see its own docstring.
@@ -38,6 +40,16 @@ class UniformRandom:
         return actions.astype(self.space.dtype), state
 
 
+class ConstantAction:
+    """A policy that stands still: what surviving alone earns on Hopper."""
+
+    def __init__(self, action):
+        self.action = action
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.repeat(self.action[None], len(obs), axis=0), state
+
+
 def _returns(policy, n_episodes, max_steps, seed=100):
     venv = DummyVecEnv([lambda: gym.make(ENV_ID, max_episode_steps=max_steps)] * min(n_episodes, 10))
     venv.seed(seed)
@@ -66,11 +78,15 @@ def _train(steps, episodes, variant="futuredd"):
 
 
 def test_futuredd_cpu_beats_random_after_a_short_run():
-    agent, _, action_space = _train(steps=600, episodes=_first_checkpoint_episodes(20_000))
+    agent, data_return, action_space = _train(steps=600, episodes=_first_checkpoint_episodes(20_000))
     random_returns = _returns(UniformRandom(action_space), n_episodes=5, max_steps=100)
+    still_returns = _returns(ConstantAction(np.zeros(action_space.shape, action_space.dtype)), n_episodes=5,
+                             max_steps=100)
     agent_returns = _returns(agent, n_episodes=5, max_steps=100)
-    print(f"random {random_returns.mean():.1f}, FutureDD-cpu (600 steps) {agent_returns.mean():.1f}")
+    print(f"random {random_returns.mean():.1f}, zero action {still_returns.mean():.1f}, dataset {data_return:.1f}, "
+          f"FutureDD-cpu (600 steps) {agent_returns.mean():.1f}")
     assert agent_returns.mean() > 3 * random_returns.mean()
+    assert agent_returns.mean() > 0.7 * data_return > still_returns.mean()
 
 
 @pytest.mark.slow

@@ -180,11 +180,16 @@ def test_bad_mechanism_settings_are_clear_errors():
         make_config("cpu", prior_history_prob=1.5)
     with pytest.raises(ValueError, match="latent_loss_weight"):
         make_config("cpu", latent_loss_weight=-1.0)
-    make_config("cpu", variant="dd", latent_inpaint="obs")  # no latent: nothing to conflict with
+    dd = make_config("cpu", variant="dd", latent_inpaint="obs")  # no latent: nothing to conflict with
+    assert dd.latent_dim == 0 and dd.latent_inpaint == "obs"
 
 
 def test_a_deeper_prior_has_more_hidden_layers():
-    assert len(FutureDDModel(5, 2, make_config("cpu", prior_layers=3)).prior.embed) == 6
+    """``prior_layers`` hidden layers before the head."""
+    def hidden_layers(depth):
+        prior = FutureDDModel(5, 2, make_config("cpu", prior_layers=depth)).prior
+        return sum(isinstance(m, torch.nn.Linear) for m in prior.embed)
+    assert hidden_layers(3) == 3 and hidden_layers(1) == 1
 
 
 def test_without_inverse_latent_the_inverse_dynamics_ignores_z_and_puts_no_gradient_into_the_encoder():

@@ -59,8 +59,9 @@ def test_cosine_schedule(steps):
     unclipped = betas < 0.999
     np.testing.assert_allclose(alphas_cumprod[unclipped], f[unclipped], rtol=1e-6, atol=1e-9)
     diffusion = GaussianDiffusion(steps)
-    total = diffusion.sqrt_alphas_cumprod ** 2 + diffusion.sqrt_one_minus_alphas_cumprod ** 2
-    torch.testing.assert_close(total, torch.ones(steps))
+    np.testing.assert_allclose(diffusion.sqrt_alphas_cumprod.numpy() ** 2, alphas_cumprod, rtol=1e-5)
+    np.testing.assert_allclose(diffusion.sqrt_one_minus_alphas_cumprod.numpy() ** 2, 1 - alphas_cumprod, rtol=1e-5,
+                               atol=1e-7)
 
 
 def _draw(seed=0):
@@ -114,6 +115,67 @@ def test_a_warm_start_re_noises_the_guess_to_step_k_and_denoises_in_k_steps():
         diffusion.ddpm(oracle, guess, 21, lambda x: x, lambda x: x, 0.5, _draw())
     with pytest.raises(ValueError, match="all 20 steps"):
         diffusion.ddpm(oracle, None, 5, lambda x: x, lambda x: x, 0.5, _draw(), guess.shape)
+
+
+def _recording_draw(seed=0):
+    """A standard-normal draw that keeps what it drew, so a test can rebuild each step by hand."""
+    g, drawn = torch.Generator().manual_seed(seed), []
+
+    def draw(shape):
+        drawn.append(torch.randn(shape, generator=g, dtype=torch.float64).float())
+        return drawn[-1]
+    return draw, drawn
+
+
+def _schedule(steps):
+    """The textbook quantities, from the betas alone (Ho et al. 2020, eqs. 6-7), in float64."""
+    betas = cosine_beta_schedule(steps)
+    alpha_bar = np.cumprod(1 - betas)
+    return betas, alpha_bar, np.append(1.0, alpha_bar[:-1])
+
+
+def _eps_model(seen):
+    def denoise(x, k):  # depends on x and k, so a step that reads the wrong x or k shows
+        seen.append((int(k[0]), x.clone()))
+        return 0.3 * x + 0.05 * k[:, None, None] - 0.1
+    return denoise
+
+
+def test_every_ddpm_step_is_the_textbook_posterior_draw():
+    steps, temperature = 10, 0.5
+    diffusion, (betas, alpha_bar, alpha_bar_prev) = GaussianDiffusion(steps), _schedule(steps)
+    seen, (draw, drawn) = [], _recording_draw(1)
+    out = diffusion.ddpm(_eps_model(seen), None, steps, lambda x: x, lambda x: x, temperature, draw, (2, 6, 3))
+    assert [k for k, _ in seen] == list(reversed(range(steps)))
+    torch.testing.assert_close(seen[0][1], temperature * drawn[0])
+    assert len(drawn) == steps  # the start, then one draw per step but the last
+    for i, (k, x) in enumerate(seen):
+        x, eps = x.double(), 0.3 * x.double() + 0.05 * k - 0.1
+        x0 = (x - np.sqrt(1 - alpha_bar[k]) * eps) / np.sqrt(alpha_bar[k])
+        mean = (np.sqrt(alpha_bar_prev[k]) * betas[k] * x0 + np.sqrt(1 - betas[k]) * (1 - alpha_bar_prev[k]) * x) / (
+            1 - alpha_bar[k])
+        std = np.sqrt(betas[k] * (1 - alpha_bar_prev[k]) / (1 - alpha_bar[k]))
+        expected = mean if k == 0 else mean + temperature * std * drawn[i + 1].double()
+        following = out if k == 0 else seen[i + 1][1]
+        torch.testing.assert_close(following.double(), expected, rtol=1e-4, atol=1e-5)
+
+
+def test_ddim_steps_on_its_evenly_spaced_schedule_along_the_predicted_noise():
+    steps = 5
+    diffusion, (_, alpha_bar, _) = GaussianDiffusion(steps), _schedule(steps)
+    seen, (draw, drawn) = [], _recording_draw(2)
+    out = diffusion.ddim(_eps_model(seen), (2, 6, 3), 4, lambda x: x, lambda x: x, 1.0, draw)
+    assert [k for k, _ in seen] == [4, 3, 1, 0]  # round(linspace(4, 0, 4))
+    assert len(drawn) == 1  # eta = 0: only the start is drawn
+    for i, (k, x) in enumerate(seen):
+        x, eps = x.double(), 0.3 * x.double() + 0.05 * k - 0.1
+        x0 = (x - np.sqrt(1 - alpha_bar[k]) * eps) / np.sqrt(alpha_bar[k])
+        if i + 1 < len(seen):
+            k_next = seen[i + 1][0]
+            expected, following = np.sqrt(alpha_bar[k_next]) * x0 + np.sqrt(1 - alpha_bar[k_next]) * eps, seen[i + 1][1]
+        else:
+            expected, following = x0, out
+        torch.testing.assert_close(following.double(), expected, rtol=1e-4, atol=1e-5)
 
 
 def _labelled_episodes(lengths, obs_dim=3, act_dim=2):
@@ -259,7 +321,8 @@ def test_one_paper_training_step(hopper_random_episodes):
     optimizer.step()
     assert np.isfinite(loss.item()) and {"diffusion", "inverse", "kl_prior", "kl_standard"} <= logs.keys()
     assert any(not torch.equal(a, b) for a, b in zip(before, model.unet.parameters(), strict=True))
-    assert all(p.grad is not None for p in model.encoder.parameters() if p.requires_grad)
+    grads = [p.grad for p in model.encoder.parameters() if p.requires_grad]
+    assert all(g is not None for g in grads) and sum(float(g.abs().sum()) for g in grads) > 0  # the encoder learns
 
 
 def test_planned_trajectories_stay_in_the_clipped_range():
@@ -294,7 +357,9 @@ def test_preset_differences_list_every_field_where_cpu_departs_from_paper():
     from futuredd_agent.config import preset_differences
 
     differences = {name: (paper, cpu) for name, paper, cpu in preset_differences()}
-    assert differences["horizon"] == (100, 16) and differences["diffusion_steps"] == (200, 20)
+    for name in ("horizon", "diffusion_steps"):
+        assert differences[name] == (getattr(make_config("paper"), name), getattr(make_config("cpu"), name))
+    assert differences["horizon"][0] > differences["horizon"][1]
     assert "guidance_weight" not in differences  # the same in both
     for name, (paper, cpu) in differences.items():
         assert make_config("paper").to_dict()[name] == paper and make_config("cpu").to_dict()[name] == cpu
@@ -423,7 +488,7 @@ def test_the_speed_benchmark_records_each_training_round_so_load_noise_is_visibl
     agents, episodes = BENCH_AGENT._agents("cpu", None)
     result = BENCH_AGENT.bench_training(agents, episodes, steps_per_round=1, rounds=3)
     assert (result["training_rounds"], result["steps_per_round"], len(result["round_ratios"])) == (3, 1, 3)
-    assert all(r > 0 for r in result["round_ratios"])
+    assert result["futuredd_over_dd"] == pytest.approx(result["futuredd_steps_per_s"] / result["dd_steps_per_s"])
     assert min(result["round_ratios"]) - 1e-9 <= result["futuredd_over_dd"] <= max(result["round_ratios"]) + 1e-9
     assert "rounds" in BENCH_AGENT._ratio_range({**result, "futuredd_over_dd": 1.0})
     with pytest.raises(SystemExit):
@@ -461,4 +526,3 @@ def test_a_variants_own_field_cannot_be_overridden_and_lists_parse_from_text():
     config = make_config("cpu", **overrides)
     assert config.unet_mults == (1, 2) and config == make_config("cpu", unet_mults=(1, 2), beta=0.05,
                                                                  latent_inpaint="obs")  # a list is a tuple
-    assert all(make_config(p, v) for p in PRESETS for v in VARIANTS)

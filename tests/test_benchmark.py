@@ -39,7 +39,7 @@ def test_sweep_writes_one_json_per_run_skips_them_on_rerun_and_renders(tiny_hopp
     assert not outcome.failed, outcome.failed
     assert sorted(outcome.completed) == sorted(s.run_id for s in specs)
     record = json.loads(specs[0].result_path(tmp_path).read_text())
-    assert record["spec"]["method"] == "bc" and record["dataset"]["id"] == "pomdp/hopper/medium-v0"
+    assert record["spec"]["method"] == "bc" and record["dataset"]["id"] == specs[0].dataset_id
     assert len(record["scores"]["returns"]) == 2 and record["wall_time_s"]["total"] > 0
     assert record["git_commit"] == git_commit() and record["machine"]["torch_threads"] == 1  # None from an sdist
     assert record["config"]["class"] == "TD3BC" and record["config"]["alpha"] == 0.0
@@ -150,7 +150,7 @@ def test_a_failed_run_is_reported_and_the_others_finish(tiny_hopper, tmp_path):
     missing = RunSpec("bc", "Hopper", "expert", "D2", 0, steps=3, eval_episodes=1, max_episode_steps=5)
     outcome = run_sweep([good, online, missing], tmp_path, root, workers=1, progress=False)
     assert outcome.completed == [good.run_id, online.run_id]
-    assert "pomdp/hopper/expert-v0" in outcome.failed[missing.run_id]
+    assert missing.dataset_id in outcome.failed[missing.run_id]
     assert json.loads(online.result_path(tmp_path).read_text())["dataset"] is None
     rows = markdown_table(load_results(tmp_path)).splitlines()
     assert rows[2].startswith("| hopper-medium (D2) |") and rows[3].startswith("| hopper-online (D2) | – |")
@@ -242,7 +242,7 @@ def test_ray_backend_runs_a_tiny_sweep_on_a_local_ray_and_reports_a_failed_run(t
     missing = RunSpec("bc", "Hopper", "expert", "D2", 0, steps=3, eval_episodes=1, max_episode_steps=5)
     outcome = run_sweep([*specs, missing], tmp_path, root, backend="ray", workers=2, progress=False)
     assert sorted(outcome.completed) == sorted(s.run_id for s in specs)
-    assert list(outcome.failed) == [missing.run_id] and "pomdp/hopper/expert-v0" in outcome.failed[missing.run_id]
+    assert list(outcome.failed) == [missing.run_id] and missing.dataset_id in outcome.failed[missing.run_id]
     assert all(finished(s, tmp_path) for s in specs) and not finished(missing, tmp_path)
 
 

@@ -12,6 +12,7 @@ from scripts_module import load_script
 from baselines import TD3BC, OnlineSAC
 from benchmarking.saved import load_model, trained_env
 from futuredd_agent import FutureDD
+from offline_data.references import reference_scores
 from pomdp_envs import get_mask
 from pomdp_envs.headless import INSTALL_HINT, has_display, headless_backend
 
@@ -69,7 +70,8 @@ def test_enjoy_plays_a_baseline_with_capped_episodes_and_prints_scores(saved, ca
     episodes = _episode_lines(out)
     assert len(episodes) == 2 and all(1 <= n <= 4 for _, n in episodes)
     assert "episode 1 (seed 6)" in out and out.count("normalized") == 3  # per episode, then the mean
-    assert "D4RL reference -20.2723 / 3234.3" in out
+    low, high = reference_scores("Hopper")
+    assert f"D4RL reference {low:g} / {high:g}" in out
 
 
 def test_enjoy_refuses_an_env_the_model_was_not_trained_for(saved):

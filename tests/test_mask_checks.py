@@ -1,6 +1,8 @@
 """A mask of the same size that keeps other dims is refused: by FutureDD.load and the baselines' load with
 ``env=``, and by ``learn`` on data masked otherwise. The error names both masks."""
 
+import re
+
 import gymnasium as gym
 import pytest
 
@@ -13,6 +15,8 @@ from pomdp_envs import get_mask
 D2 = "pomdp_envs/Hopper-D2-v0"
 #: Hopper without its first two dims: 9 dims like D2, other dims.
 OTHER = {"id": "pomdp_envs/Hopper-v0", "mask": "drop:0,1"}
+#: Hopper's D2, written as the dims it drops: another spec of the same mask.
+D2_AS_DROP = "drop:" + ",".join(map(str, get_mask(D2).dropped))
 
 
 def _env(spec):
@@ -54,13 +58,13 @@ def saved_futuredd(spaces, tmp_path_factory):
 def test_futuredd_load_refuses_an_env_of_the_same_size_masked_otherwise(saved_futuredd):
     env = _env(OTHER)
     assert env.observation_space.shape == (9,)
-    with pytest.raises(ValueError, match=r"the env is masked 'drop:0,1' of Hopper \(keeps 2-10 of 11 dims\), "
-                                         r"but .* masked 'D2' of Hopper \(keeps 0-4,7-10 of 11 dims\)"):
+    with pytest.raises(ValueError, match=re.escape(f"the env is masked {_mask(OTHER).describe()}") + ", but .* "
+                       + re.escape(f"masked {get_mask(D2).describe()}")):
         FutureDD.load(saved_futuredd, env=env)
 
 
 def test_futuredd_load_accepts_the_same_dims_under_another_spec_and_an_env_without_a_mask(saved_futuredd):
-    FutureDD.load(saved_futuredd, env=_env({"id": "pomdp_envs/Hopper-v0", "mask": "drop:5,6"}))  # D2 of Hopper
+    FutureDD.load(saved_futuredd, env=_env({"id": "pomdp_envs/Hopper-v0", "mask": D2_AS_DROP}))
     FutureDD.load(saved_futuredd, env=_NoMaskEnv(_env(D2)))  # shapes only
 
 
@@ -79,7 +83,7 @@ def test_futuredd_learn_refuses_data_masked_otherwise(spaces, tiny_hopper, hoppe
         agent.learn(_masked(tiny_hopper, OTHER), total_steps=1, progress_bar=False)
     with pytest.raises(ValueError, match="the dataset is masked 'drop:0,1'"):  # full-state data, another mask
         agent.learn(hopper_random_episodes[:4], total_steps=1, progress_bar=False, mask=_mask(OTHER))
-    agent.learn(_masked(tiny_hopper, {"id": "pomdp_envs/Hopper-v0", "mask": "drop:5,6"}), total_steps=1,
+    agent.learn(_masked(tiny_hopper, {"id": "pomdp_envs/Hopper-v0", "mask": D2_AS_DROP}), total_steps=1,
                 progress_bar=False)
 
 

@@ -233,10 +233,27 @@ def test_dm_control_p_and_v_partition_the_kinematic_keys_with_the_readme_counts(
 
 @pytest.mark.parametrize("task", [t for t, b in pomdp_envs.BASE_TASKS.items() if b.family == MUJOCO])
 def test_position_and_velocity_presets_partition_the_joint_state(task):
-    _, layout = pomdp_envs.make_base_env(task)
-    p = set(ObservationMask.resolve("P", layout).kept)
-    v = set(ObservationMask.resolve("V", layout).kept)
-    assert p and v and not p & v
+    """Read from the simulator, not the layout: V is every dim that moves with qvel and P every dim that moves
+    with qpos alone; a velocity dim that also moves with qpos (a contact force, cinert) belongs to neither."""
+    sim = Simulator(task)
+    try:
+        p = set(ObservationMask.resolve("P", sim.layout).kept)
+        v = set(ObservationMask.resolve("V", sim.layout).kept)
+        assert p and v and not p & v
+        sim.walk(5)
+        qpos, _ = sim.state()
+        rng = np.random.default_rng(0)
+        qvel = rng.uniform(-1.0, 1.0, sim.model.nv)  # well inside Walker2d's velocity clip of 10
+        before = sim.observe(qpos, qvel)
+        by_qvel = sim.observe(qpos, qvel + rng.uniform(0.5, 1.0, sim.model.nv))
+        by_qpos = sim.observe(qpos + rng.uniform(0.05, 0.1, sim.model.nq), qvel)
+
+        def moved(after):
+            return {i for i in range(len(before)) if not np.isclose(before[i], after[i], rtol=0, atol=1e-9)}
+        assert v <= moved(by_qvel) and not v & moved(by_qpos)
+        assert p <= moved(by_qpos) and not p & moved(by_qvel)
+    finally:
+        sim.close()
 
 
 def test_mask_forms_resolve_as_documented():

@@ -81,6 +81,7 @@ def test_planning_gives_the_prior_the_envs_last_k_observations():
     for step, obs in enumerate(observations.astype(np.float32)):
         _, state = agent.predict(obs, state=state, episode_start=np.array([step == 0, step == 3]))
     normalized = torch.as_tensor(agent.obs_normalizer.normalize(observations.astype(np.float32)))
+    assert len(seen) == len(observations)  # one prior call per step: a plan that skipped the prior shows
     for step, x in enumerate(seen):
         for env, start in ((0, 0), (1, 3 if step >= 3 else 0)):
             past = [normalized[max(step - lag, start), env] for lag in range(k, 0, -1)]

@@ -60,3 +60,17 @@ def test_the_readme_pomdp_envs_snippet_runs():
     namespace = {}
     exec(readme_block("mask.apply(full_states)"), namespace)  # noqa: S102 - our README
     assert namespace["masked"].shape == (4, 9)
+
+
+def test_the_readme_snippets_load_the_datasets_that_collection_writes_today():
+    """A snippet's ``pomdp/<task>/<kind>-v<N>`` must be the version ``collect_datasets.py`` writes by default (each
+    task's current one): a snippet left on an earlier version finds no data on a fresh machine."""
+    from offline_data.collect import dataset_id
+
+    snippets = "\n".join(re.findall(r"```python\n(.*?)```", (REPO / "README.md").read_text(), re.S))
+    named = re.findall(r"pomdp/([a-z0-9]+)/([a-z-]+)-v(\d+)", snippets)
+    assert named, "the README's snippets name no pomdp dataset"
+    tasks = {task.lower(): task for task in ("Hopper", "Walker2d", "HalfCheetah")}
+    for task, kind, version in named:
+        expected = dataset_id(tasks[task], kind, dataset_version(tasks[task]))
+        assert f"pomdp/{task}/{kind}-v{version}" == expected, f"a README snippet loads an earlier version: {expected}"
