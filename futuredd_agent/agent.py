@@ -351,9 +351,10 @@ class FutureDD:
         sampler, steps = self._check_sampler(self.sampler if sampler is None else sampler,
                                              self.sampling_steps if sampling_steps is None else sampling_steps)
         weight = self.guidance_weight if guidance_weight is None else guidance_weight
-        if not (np.isfinite(target) and np.isfinite(weight) and weight >= 0):  # NaN would plan NaN actions
-            raise ValueError(f"target_return must be finite and guidance_weight finite and >= 0; got {target}, "
-                             f"{weight}")
+        if not np.isfinite(target):  # NaN would plan NaN actions
+            raise ValueError(f"target_return must be finite; got {target}")
+        if not (np.isfinite(weight) and weight >= 0):
+            raise ValueError(f"guidance_weight must be finite and >= 0; got {weight}")
         generators = [_call_generator(seeds[i], calls[i]) for i in range(n)]
         device = self.device
         with torch.no_grad():

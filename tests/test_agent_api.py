@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import select
 import shutil
 import signal
@@ -335,8 +336,10 @@ def test_predict_rejects_bad_observations(trained, observation, message):
 
 
 def test_predict_rejects_a_non_finite_target_or_a_negative_guidance_weight(trained):
-    for overrides in ({"target_return": float("nan")}, {"guidance_weight": -1.0}, {"guidance_weight": np.inf}):
-        with pytest.raises(ValueError, match="target_return must be finite"):
+    for overrides, message in (({"target_return": float("nan")}, "target_return must be finite; got nan"),
+                               ({"guidance_weight": -1.0}, "guidance_weight must be finite and >= 0; got -1.0"),
+                               ({"guidance_weight": np.inf}, "guidance_weight must be finite and >= 0; got inf")):
+        with pytest.raises(ValueError, match=re.escape(message)):
             trained.predict(np.zeros(9), episode_start=[True], **overrides)
 
 
