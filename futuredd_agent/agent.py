@@ -66,14 +66,22 @@ class FutureDD:
     """FutureDD (Decision Diffuser with ``variant="dd"``, w/oR with ``variant="futuredd_wor"``).
 
     ``observation_space`` is the *masked* observation space the agent acts on;
-    ``mask`` (a ``pomdp_envs.ObservationMask``) is how full-state datasets are
-    masked for it, recorded in the checkpoint.
+    ``mask`` (a ``pomdp_envs.ObservationMask`` or a ``pomdp_envs`` id) is how
+    full-state datasets are masked for it, recorded in the checkpoint; without
+    one, the first ``learn`` on masked data records the data's.
     """
 
+    #: The variant every agent of the class is; None: any, ``variant`` (default "futuredd") says which.
+    fixed_variant: str | None = None
+
     def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box,
-                 config: str | FutureDDConfig = "cpu", variant: str = "futuredd", seed: int = 0,
+                 config: str | FutureDDConfig = "cpu", variant: str | None = None, seed: int = 0,
                  device: str = "cpu", mask=None, **overrides):
+        from pomdp_envs import as_mask
+
         box_to_dict(observation_space), box_to_dict(action_space)  # validates both
+        variant = self._variant(variant)
+        mask = as_mask(mask)
         self.observation_space, self.action_space = observation_space, action_space
         self.config = make_config(config, variant, **overrides)
         self.variant, self.mask, self.seed = variant, mask, seed
@@ -98,6 +106,15 @@ class FutureDD:
         self.sampling_steps = self.config.sampling_steps_of(self.sampler)
         self._stateless_calls = 0  # predict calls in a row without a state: a loop that drops it plans blind
 
+    @classmethod
+    def _variant(cls, variant: str | None) -> str:
+        if cls.fixed_variant is None:
+            return "futuredd" if variant is None else variant
+        if variant not in (None, cls.fixed_variant):
+            raise ValueError(f"{cls.__name__} is FutureDD's {cls.fixed_variant!r} variant, not {variant!r}: use "
+                             f"FutureDD(..., variant={variant!r}), or FutureDD.load for a saved agent of any variant")
+        return cls.fixed_variant
+
     @staticmethod
     def _action_normalizer(space: gym.spaces.Box) -> Normalizer:
         if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
@@ -105,17 +122,24 @@ class FutureDD:
         return Normalizer(space.low.astype(np.float32), space.high.astype(np.float32))
 
     @classmethod
-    def from_dataset(cls, dataset, mask=None, config: str | FutureDDConfig = "cpu", variant: str = "futuredd",
+    def from_dataset(cls, dataset, mask=None, config: str | FutureDDConfig = "cpu", variant: str | None = None,
                      seed: int = 0, **kwargs) -> FutureDD:
-        """An agent whose spaces come from a Minari dataset (the mask sets the observation space)."""
+        """An agent whose spaces come from a Minari dataset (the mask, an ``ObservationMask`` or a ``pomdp_envs``
+        id, sets the observation space)."""
         import minari
+
+        from pomdp_envs import as_mask
 
         if isinstance(dataset, str):
             dataset = minari.load_dataset(dataset)
-        space = dataset.observation_space
+        space, mask = dataset.observation_space, as_mask(mask)
         if mask is not None:
-            if isinstance(space, gym.spaces.Dict):
+            if isinstance(space, gym.spaces.Dict) and mask.key in space.spaces:
                 space = space[mask.key]
+            if not isinstance(space, gym.spaces.Box) or space.shape != (mask.size,):
+                raise ValueError(f"mask {mask.describe()} is for {mask.size}-dim observations"
+                                 f"{f' under key {mask.key!r}' if mask.key else ''}, but dataset "
+                                 f"{dataset.spec.dataset_id!r} has observation space {dataset.observation_space}")
             kept = list(mask.kept)
             space = gym.spaces.Box(space.low[kept], space.high[kept], dtype=space.dtype)
         return cls(space, dataset.action_space, config=config, variant=variant, seed=seed, mask=mask, **kwargs)
@@ -142,19 +166,24 @@ class FutureDD:
         """``dataset`` (what ``learn`` accepts) as episodes of the observations this agent acts on: full-state
         data is masked with ``mask``, by default the agent's own; already masked data is taken as it is."""
         from futuredd_agent.checkpoint import check_same_mask
-        from pomdp_envs import get_mask
 
-        already_masked = isinstance(dataset, Episodes) or hasattr(dataset, "episode_starts")
-        # A MaskedDataset records its mask (Episodes do not); full-state data gets ``mask`` or the agent's.
-        data_mask = getattr(dataset, "mask", None) if already_masked else (mask if mask is not None else self.mask)
+        already_masked, data_mask = self._data_mask(dataset, mask)
         episodes = episodes_from(dataset, None if already_masked else data_mask)
         if episodes.obs_dim != self.observation_space.shape[0] or episodes.action_dim != self.action_space.shape[0]:
             raise ValueError(f"dataset gives observations of {episodes.obs_dim} dims and actions of "
                              f"{episodes.action_dim}; the agent expects {self.observation_space.shape[0]} and "
                              f"{self.action_space.shape[0]} (is the mask right?)")
-        check_same_mask(self.mask, get_mask(data_mask) if isinstance(data_mask, str) else data_mask,
-                        "the agent acts on observations masked", "the dataset")  # same size, other dims?
+        check_same_mask(self.mask, data_mask, "the agent acts on observations masked", "the dataset")  # other dims?
         return episodes
+
+    def _data_mask(self, dataset, mask):
+        """Whether ``dataset`` is already masked, and its mask: a ``MaskedDataset`` records it (``Episodes`` do
+        not); full-state data gets ``mask`` or the agent's."""
+        from pomdp_envs import as_mask
+
+        already_masked = isinstance(dataset, Episodes) or hasattr(dataset, "episode_starts")
+        return already_masked, as_mask(getattr(dataset, "mask", None) if already_masked
+                                       else (mask if mask is not None else self.mask))
 
     def learn(self, dataset, total_steps: int, callback=None, progress_bar: bool = True, mask=None,
               checkpoint_dir: str | Path | None = None, resume: bool = False, log_dir: str | Path | None = None,
@@ -175,7 +204,12 @@ class FutureDD:
         ``offline_data.loading.load_masked`` (already masked), or a list of
         full-state episode dicts.
         """
+        if not isinstance(total_steps, (int, np.integer)) or isinstance(total_steps, bool) or total_steps < 0:
+            raise ValueError(f"total_steps must be an int >= 0 (every step the agent has trained, counted as a "
+                             f"checkpoint resumes it); got {total_steps!r}")
         episodes = self.masked_episodes(dataset, mask)
+        if self.mask is None:  # an agent built from its spaces alone acts on the data's mask: record it
+            self.mask = self._data_mask(dataset, mask)[1]
         self._dataset_fingerprint = episodes_fingerprint(episodes)  # a training state records it
         checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         if checkpoint_dir is not None and log_dir is not None and (
@@ -588,14 +622,17 @@ def init_callback(model, callback) -> BaseCallback:
     return callback
 
 
-def DecisionDiffuser(observation_space, action_space, config="cpu", **kwargs) -> FutureDD:  # noqa: N802
-    """Decision Diffuser: FutureDD with d_z = 0 (no future encoder, no prior)."""
-    return FutureDD(observation_space, action_space, config=config, variant="dd", **kwargs)
+class DecisionDiffuser(FutureDD):
+    """Decision Diffuser: FutureDD with d_z = 0 (no future encoder, no prior). The class only fixes the variant,
+    so that ``DecisionDiffuser.load`` and ``.from_dataset`` read as SB3's ``TD3.load`` does."""
+
+    fixed_variant = "dd"
 
 
-def FutureDDWithoutReturn(observation_space, action_space, config="cpu", **kwargs) -> FutureDD:  # noqa: N802
-    """FutureDD w/oR: the prior is conditioned on the observation only."""
-    return FutureDD(observation_space, action_space, config=config, variant="futuredd_wor", **kwargs)
+class FutureDDWithoutReturn(FutureDD):
+    """FutureDD w/oR: the prior is conditioned on the observation only (a fixed variant, as ``DecisionDiffuser``)."""
+
+    fixed_variant = "futuredd_wor"
 
 
 def _adam(parameters, learning_rate: float) -> torch.optim.Adam:

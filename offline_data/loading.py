@@ -17,7 +17,7 @@ import minari
 import numpy as np
 
 from offline_data.fingerprint import fingerprint
-from pomdp_envs import ObservationMask, get_mask
+from pomdp_envs import ObservationMask, as_mask
 
 
 @dataclass(frozen=True)
@@ -83,14 +83,6 @@ class MaskedDataset:
         return 100.0 * (np.asarray(returns) - self.ref_min_score) / (self.ref_max_score - self.ref_min_score)
 
 
-def _resolve_mask(mask: ObservationMask | str | None) -> ObservationMask | None:
-    if mask is None or isinstance(mask, ObservationMask):
-        return mask
-    if isinstance(mask, str):
-        return get_mask(mask)
-    raise ValueError(f"mask must be an ObservationMask, a pomdp_envs env id or None; got {type(mask).__name__}")
-
-
 def load_masked(dataset: str | minari.MinariDataset, mask: ObservationMask | str | None = None) -> MaskedDataset:
     """Load ``dataset`` (a Minari id or a ``MinariDataset``) and mask its observations.
 
@@ -111,7 +103,7 @@ def load_masked(dataset: str | minari.MinariDataset, mask: ObservationMask | str
     if not isinstance(dataset, minari.MinariDataset):
         raise ValueError(f"dataset must be a Minari id or a MinariDataset; got {type(dataset).__name__}")
     name = dataset.spec.dataset_id
-    mask = _resolve_mask(mask)
+    mask = as_mask(mask)
     space = dataset.observation_space
     if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
         raise ValueError(f"dataset {name!r} has observation space {space}; load_masked needs flat Box observations")

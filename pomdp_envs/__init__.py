@@ -23,6 +23,7 @@ from pomdp_envs.wrappers import CorruptObservation, MaskObservation  # noqa: E40
 
 __all__ = [
     "BASE_TASKS",
+    "as_mask",
     "PRESETS",
     "CorruptObservation",
     "MaskObservation",
@@ -51,6 +52,18 @@ def get_mask(env_id: str, **kwargs) -> ObservationMask:
         return env.get_wrapper_attr("observation_mask")
     finally:
         env.close()
+
+
+def as_mask(mask: ObservationMask | str | None) -> ObservationMask | None:
+    """What every ``mask=`` argument accepts: an ``ObservationMask``, a ``pomdp_envs`` id (its mask), or None."""
+    if mask is None or isinstance(mask, ObservationMask):
+        return mask
+    if isinstance(mask, str):
+        if "/" not in mask:  # "D2" alone names no task
+            raise ValueError(f"mask {mask!r} is not a pomdp_envs id: pass an id whose mask to use, such as "
+                             f"'pomdp_envs/Hopper-D2-v0', or an ObservationMask")
+        return get_mask(mask)
+    raise ValueError(f"mask must be an ObservationMask, a pomdp_envs env id or None; got {type(mask).__name__}")
 
 
 register_envs()

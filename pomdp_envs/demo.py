@@ -24,7 +24,8 @@ def _flat(observation, key):
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--env", default="pomdp_envs/Hopper-D2-v0", help="an id that python -m pomdp_envs lists")
-    parser.add_argument("--mask", help="override the id's mask: a preset, keep:…, drop:… or random:K")
+    parser.add_argument("--mask", help="override the id's mask: a preset, keep:…, drop:… or random:K (on the "
+                                       "task's configurable id, since a preset id fixes its mask)")
     parser.add_argument("--noise-std", type=float, default=0.0)
     parser.add_argument("--dropout-prob", type=float, default=0.0)
     parser.add_argument("--flicker-prob", type=float, default=0.0)
@@ -34,7 +35,10 @@ def main(argv=None) -> None:
 
     kwargs = {k: v for k, v in {"mask": args.mask, "noise_std": args.noise_std, "dropout_prob": args.dropout_prob,
                                 "flicker_prob": args.flicker_prob}.items() if v}
-    env = gym.make(args.env, **kwargs)
+    env_id = args.env
+    if args.mask and gym.spec(env_id).kwargs.get("preset"):  # e.g. Hopper-D2-v0 with --mask P: Hopper-v0's P
+        env_id = pomdp_envs.env_id(gym.spec(env_id).kwargs["task"])
+    env = gym.make(env_id, **kwargs)
     task = env.spec.kwargs["task"]
     full_env = gym.make(pomdp_envs.env_id(task, "F"))
     mask: pomdp_envs.ObservationMask = env.get_wrapper_attr("observation_mask")
@@ -43,7 +47,7 @@ def main(argv=None) -> None:
     corruption = kwargs.copy()
     corruption.pop("mask", None)
 
-    print(f"{args.env}: base task {task}, mask {mask.spec!r}, the agent sees {len(mask.kept)} of {mask.size} dims"
+    print(f"{env_id}: base task {task}, mask {mask.spec!r}, the agent sees {len(mask.kept)} of {mask.size} dims"
           + (f" of obs[{mask.key!r}]" if mask.key else ""))
     print("dropped: " + (", ".join(f"{i} ({names[i]})" for i in mask.dropped) or "nothing"))
     if corruption:

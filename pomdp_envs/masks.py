@@ -61,8 +61,10 @@ def _parse_items(text: str, layout: ObservationLayout) -> set[int]:
                 f"cannot read mask item {item!r}: {_ITEMS_HELP}; "
                 f"groups are {list(layout.group_names)}"
             ) from None
+        if not span:
+            raise ValueError(f"mask range {item!r} runs backwards: write it low-high, e.g. '{hi}-{lo}'")
         bad = [i for i in span if not 0 <= i < layout.size]
-        if bad or not span:
+        if bad:
             raise ValueError(
                 f"mask index {item!r} is out of range: valid indices are 0..{layout.size - 1}"
             )

@@ -8,7 +8,10 @@ The model is a saved FutureDD agent (agent.json) or baseline (baseline.json).
 The env defaults to the one it was trained for, read from the checkpoint (its
 mask and base task, or OnlineSAC's env id); --env plays another id, whose spaces
 and mask are checked against the checkpoint's. Episode i is reset with seed
---seed + i, as the evaluation harness does. --video writes one MP4 per episode
+--seed + i, as the evaluation harness does; each episode's line is printed as
+it ends. Torch runs on --threads threads (default 1: these models plan fastest
+on one, and more threads than free cores slow planning by orders of magnitude
+on a busy machine). --video writes one MP4 per episode
 through Gymnasium's RecordVideo (needs moviepy, in the benchmark extra, and an
 OpenGL backend: see the README's headless rendering note).
 """
@@ -37,11 +40,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--max-steps", type=int, help="cap each episode at this many steps (default: the env's "
                                                       "own time limit)")
     parser.add_argument("--video", metavar="DIR", help="record every episode as an MP4 in DIR")
-    parser.add_argument("--stochastic", action="store_true", help="predict with deterministic=False")
+    parser.add_argument("--stochastic", action="store_true",
+                        help="predict with deterministic=False; for FutureDD this changes only how z is drawn under "
+                             "plan_latent='mean' (the cpu preset always samples z, from the episode's seeded stream)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--device", default="cpu", help="torch device to load the model on")
     args = parser.parse_args(argv)
-    if args.episodes < 1 or (args.max_steps is not None and args.max_steps < 1):
-        parser.error("--episodes and --max-steps must be positive")
+    if args.episodes < 1 or args.threads < 1 or (args.max_steps is not None and args.max_steps < 1):
+        parser.error("--episodes, --threads and --max-steps must be positive")
     return args
 
 
@@ -56,8 +62,10 @@ def make_env(env_id: str, kwargs: dict, max_steps: int | None, video: str | None
     return env
 
 
-def play(model, env: gym.Env, episodes: int, seed: int, deterministic: bool = True) -> tuple[list, list]:
-    """Returns and lengths of ``episodes`` episodes, with SB3's recurrent ``predict`` arguments."""
+def play(model, env: gym.Env, episodes: int, seed: int, deterministic: bool = True,
+         on_episode=None) -> tuple[list, list]:
+    """Returns and lengths of ``episodes`` episodes, with SB3's recurrent ``predict`` arguments;
+    ``on_episode(i, return, length)`` is called as each one ends."""
     returns, lengths = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
@@ -69,11 +77,22 @@ def play(model, env: gym.Env, episodes: int, seed: int, deterministic: bool = Tr
             total, steps, start, done = total + float(reward), steps + 1, False, terminated or truncated
         returns.append(total)
         lengths.append(steps)
+        if on_episode is not None:
+            on_episode(i, total, steps)
     return returns, lengths
 
 
+def model_label(model) -> str:
+    """``TD3BC``, or for a FutureDD agent its variant: ``FutureDD (variant 'dd')``."""
+    variant = getattr(model, "variant", None)
+    return type(model).__name__ + (f" (variant {variant!r})" if variant not in (None, "futuredd") else "")
+
+
 def main(argv=None) -> int:
+    import torch
+
     args = parse_args(argv)
+    torch.set_num_threads(args.threads)
     try:  # a wrong path, a mistyped id or an env the model was not trained for: a message, not a traceback
         env_id, kwargs = (args.env, {}) if args.env else trained_env(args.model)
         env = make_env(env_id, kwargs, args.max_steps, args.video)
@@ -86,16 +105,25 @@ def main(argv=None) -> int:
         except (FileNotFoundError, ValueError) as err:
             raise SystemExit(f"enjoy.py: error: {err}") from None
         settings = ", ".join(f"{k}={v}" for k, v in kwargs.items())
-        print(f"{type(model).__name__} from {args.model} on {env_id}{f' ({settings})' if settings else ''}: "
-              f"{args.episodes} episode(s) from seed {args.seed}")
-        returns, lengths = play(model, env, args.episodes, args.seed, deterministic=not args.stochastic)
+        print(f"{model_label(model)} from {args.model} on {env_id}{f' ({settings})' if settings else ''}: "
+              f"{args.episodes} episode(s) from seed {args.seed}", flush=True)
+        config = getattr(model, "config", None)
+        if args.stochastic and config is not None and config.plan_latent != "mean":
+            print(f"  note: --stochastic changes nothing for this agent (plan_latent={config.plan_latent!r})")
+        refs = default_ref_scores(env_id)
+
+        def normalize(ret: float) -> float | None:
+            return None if refs is None else 100.0 * (ret - refs[0]) / (refs[1] - refs[0])
+
+        def report(i: int, ret: float, length: int) -> None:
+            score = "" if refs is None else f", normalized {normalize(ret):.1f}"
+            print(f"  episode {i} (seed {args.seed + i}): return {ret:.1f}, {length} steps{score}", flush=True)
+
+        returns, _ = play(model, env, args.episodes, args.seed, deterministic=not args.stochastic,
+                          on_episode=report)
     finally:
         env.close()  # RecordVideo writes the last episode's file on close
-    refs = default_ref_scores(env_id)
-    normalized = None if refs is None else [100.0 * (r - refs[0]) / (refs[1] - refs[0]) for r in returns]
-    for i, (ret, length) in enumerate(zip(returns, lengths, strict=True)):
-        score = "" if normalized is None else f", normalized {normalized[i]:.1f}"
-        print(f"  episode {i} (seed {args.seed + i}): return {ret:.1f}, {length} steps{score}")
+    normalized = None if refs is None else [normalize(r) for r in returns]
     summary = f"mean return {np.mean(returns):.1f} ± {np.std(returns):.1f}"
     if normalized is not None:
         summary += f", mean normalized {np.mean(normalized):.1f} (D4RL reference {refs[0]:g} / {refs[1]:g})"

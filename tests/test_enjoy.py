@@ -96,3 +96,14 @@ def test_enjoy_records_one_mp4_per_episode(saved, tmp_path, capsys):
     assert f"videos: {files[0]}, {files[1]}" in out
     for path, (_, steps) in zip(files, _episode_lines(out), strict=True):
         assert count_frames_and_secs(str(path))[0] == steps + 1  # the reset frame, then one per step
+
+
+def test_enjoy_names_the_variant_and_says_when_stochastic_changes_nothing(saved, capsys):
+    assert enjoy.main([str(saved / "futuredd"), "--max-steps", "2", "--stochastic"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"FutureDD from {saved / 'futuredd'}")  # the default variant, unnamed
+    assert "note: --stochastic changes nothing for this agent (plan_latent='sample')" in out
+    assert len(_episode_lines(out)) == 1
+    env = gym.make(D2)
+    dd = FutureDD(env.observation_space, env.action_space, variant="dd", mask=get_mask(D2))
+    assert enjoy.model_label(dd) == "FutureDD (variant 'dd')"

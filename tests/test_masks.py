@@ -303,6 +303,7 @@ def test_apply_rejects_states_of_the_wrong_size():
         ({"noise_std": -1.0}, r"noise_std must be a finite number >= 0"),
         ({"task": "Hopperr"}, r"unknown base task 'Hopperr'.*'Hopper'"),
         ({"mask": "drop:5-"}, r"cannot read mask item '5-'"),
+        ({"mask": "keep:4-0"}, r"mask range '4-0' runs backwards: write it low-high, e.g. '0-4'"),
         ({"dropout_prob": None}, r"dropout_prob must be a number; got None"),
         ({"flicker_prob": "often"}, r"flicker_prob must be a number; got 'often'"),
     ],
@@ -318,3 +319,13 @@ def test_a_presets_id_refuses_another_mask_and_a_number_given_as_text_is_read():
     env = gym.make("pomdp_envs/Hopper-D2-v0", flicker_prob="0.5")
     assert env.get_wrapper_attr("observation_mask").spec == "D2"
     assert env.get_wrapper_attr("corruption").flicker_prob == 0.5
+
+
+def test_the_demo_applies_a_mask_override_to_the_tasks_configurable_id(capsys):
+    """Its default id, Hopper-D2-v0, fixes its mask: ``--mask P`` shows Hopper-v0 under P, not an error."""
+    from pomdp_envs import demo
+
+    demo.main(["--mask", "P", "--steps", "1"])
+    p = ObservationMask.resolve("P", pomdp_envs.make_base_env("Hopper")[1])
+    out = capsys.readouterr().out
+    assert out.startswith(f"pomdp_envs/Hopper-v0: base task Hopper, mask 'P', the agent sees {len(p.kept)} of 11")

@@ -1,0 +1,88 @@
+"""How an agent is built: from its spaces or a dataset, with a mask given as an ObservationMask or a pomdp_envs id
+(or learned from the data), and through the fixed-variant classes, whose load reads as SB3's ``TD3.load``."""
+
+import gymnasium as gym
+import minari
+import pytest
+from agent_job import TINY, tiny_episodes
+
+import pomdp_envs  # noqa: F401  (registers the ids)
+from futuredd_agent import DecisionDiffuser, FutureDD, FutureDDWithoutReturn
+from pomdp_envs import as_mask, get_mask
+
+D2 = "pomdp_envs/Hopper-D2-v0"
+#: Hopper without its first two dims: as many dims as D2, other ones.
+OTHER = {"id": "pomdp_envs/Hopper-v0", "mask": "drop:0,1"}
+
+
+@pytest.fixture
+def hopper_dataset(tiny_hopper, monkeypatch):
+    """The tiny full-state Hopper dataset, as a MinariDataset."""
+    masked, _, root = tiny_hopper
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return minari.load_dataset(masked.dataset_id)
+
+
+def test_from_dataset_takes_a_pomdp_envs_id_as_the_mask_and_refuses_one_of_another_size(hopper_dataset):
+    agent = FutureDD.from_dataset(hopper_dataset, mask=D2, config="cpu", **TINY)
+    assert agent.mask == get_mask(D2) and agent.observation_space.shape == (len(get_mask(D2).kept),)
+    assert agent.observation_space == gym.make(D2).observation_space
+    walker = "pomdp_envs/Walker2d-D2-v0"
+    with pytest.raises(ValueError, match=rf"mask 'D2' of Walker2d .* is for {get_mask(walker).size}-dim "
+                                         rf"observations, but dataset .* has observation space"):
+        FutureDD.from_dataset(hopper_dataset, mask=walker, config="cpu", **TINY)
+    with pytest.raises(ValueError, match="mask 'D2' is not a pomdp_envs id: pass an id whose mask to use"):
+        FutureDD.from_dataset(hopper_dataset, mask="D2", config="cpu", **TINY)
+
+
+def test_a_mask_given_as_an_id_is_resolved_and_one_of_another_size_refused():
+    env = gym.make(D2)
+    agent = FutureDD(env.observation_space, env.action_space, mask=D2, **TINY)
+    assert agent.mask == get_mask(D2)
+    with pytest.raises(ValueError, match="mask keeps 11 dims but observation_space has 9"):
+        FutureDD(env.observation_space, env.action_space, mask="pomdp_envs/Hopper-F-v0", **TINY)
+    with pytest.raises(ValueError, match="mask must be an ObservationMask, a pomdp_envs env id or None; got int"):
+        as_mask(2)
+
+
+def test_an_agent_built_from_spaces_records_the_mask_its_data_was_masked_with(tmp_path):
+    """Else its checkpoint has no mask, and load(env=) could not refuse an env masked otherwise."""
+    env = gym.make(D2)
+    agent = FutureDD(env.observation_space, env.action_space, **TINY)
+    assert agent.mask is None
+    agent.learn(tiny_episodes(), total_steps=1, progress_bar=False, mask=D2)
+    assert agent.mask == get_mask(D2)
+    agent.save(tmp_path / "agent")
+    other = gym.make(OTHER["id"], mask=OTHER["mask"])
+    assert other.observation_space.shape == env.observation_space.shape
+    with pytest.raises(ValueError, match="masked 'D2' of Hopper"):
+        FutureDD.load(tmp_path / "agent", env=other)
+    unmasked = FutureDD(gym.make("pomdp_envs/Hopper-F-v0").observation_space, env.action_space, **TINY)
+    unmasked.learn(tiny_episodes(), total_steps=1, progress_bar=False)  # full states, no mask: nothing to record
+    assert unmasked.mask is None
+
+
+@pytest.mark.parametrize("total_steps", [-5, 2.5, True])
+def test_learn_refuses_a_step_count_that_is_no_count(total_steps):
+    env = gym.make(D2)
+    agent = FutureDD(env.observation_space, env.action_space, mask=D2, **TINY)
+    with pytest.raises(ValueError, match="total_steps must be an int >= 0"):
+        agent.learn(tiny_episodes(), total_steps=total_steps, progress_bar=False)
+    assert agent.num_timesteps == 0
+
+
+def test_the_fixed_variant_classes_build_save_and_load_as_their_variant(tmp_path):
+    env = gym.make(D2)
+    dd = DecisionDiffuser(env.observation_space, env.action_space, mask=D2, **TINY)
+    assert isinstance(dd, FutureDD) and dd.variant == "dd" and dd.config.latent_dim == 0
+    dd.learn(tiny_episodes(), total_steps=1, progress_bar=False)
+    dd.save(tmp_path / "dd")
+    loaded = DecisionDiffuser.load(tmp_path / "dd", env=env)
+    assert type(loaded) is DecisionDiffuser and loaded.variant == "dd"
+    assert FutureDD.load(tmp_path / "dd").variant == "dd"  # FutureDD loads every variant
+    wor = FutureDDWithoutReturn(env.observation_space, env.action_space, mask=D2, **TINY)
+    assert wor.variant == "futuredd_wor" and wor.config.prior_condition == "obs"
+    with pytest.raises(ValueError, match="FutureDDWithoutReturn is FutureDD's 'futuredd_wor' variant, not 'dd'"):
+        FutureDDWithoutReturn.load(tmp_path / "dd")
+    with pytest.raises(ValueError, match="DecisionDiffuser is FutureDD's 'dd' variant, not 'futuredd'"):
+        DecisionDiffuser(env.observation_space, env.action_space, variant="futuredd", **TINY)
