@@ -70,6 +70,14 @@ class OfflineAlgorithm:
 
     def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box, *, seed: int = 0,
                  normalize_observations: bool = True, device: str = "cpu", mask=None, **kwargs: Any):
+        from pomdp_envs import as_mask
+
+        if not isinstance(observation_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
+            raise TypeError(f"{type(self).__name__} learns offline, from data: it takes the masked observation space "
+                            f"and the action space, {type(self).__name__}(env.observation_space, env.action_space), "
+                            f"not SB3's (policy, env); got {type(observation_space).__name__}, "
+                            f"{type(action_space).__name__}")
+        mask = as_mask(mask)
         if mask is not None and len(mask.kept) != observation_space.shape[0]:
             raise ValueError(f"mask keeps {len(mask.kept)} dims but observation_space has {observation_space.shape[0]}")
         self.mask = mask

@@ -86,6 +86,9 @@ class FutureDD:
         self.config = make_config(config, variant, **overrides)
         self.variant, self.mask, self.seed = variant, mask, seed
         self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}, but torch.cuda.is_available() is False (a CPU build of torch, or "
+                             f"no GPU): use device='cpu'")
         if mask is not None and len(mask.kept) != observation_space.shape[0]:
             raise ValueError(f"mask keeps {len(mask.kept)} dims but observation_space has {observation_space.shape[0]}")
         torch.manual_seed(seed)

@@ -66,6 +66,10 @@ def open_saved(path: str | Path, json_name: str, what: str, format_version: int)
     path = recover(path)
     if not path.is_dir():
         raise FileNotFoundError(f"{path} is not a saved {what} (expected a directory with {json_name})")
+    others = sorted(p.name for p in path.glob("*.json") if p.name != json_name)
+    if not (path / json_name).is_file() and others:  # e.g. a baseline's baseline.json given to FutureDD.load
+        raise ValueError(f"{path} is not a saved {what}: it holds {', '.join(others)}, not {json_name} "
+                         f"(benchmarking.saved.load_model loads any saved model)")
     meta = read_json(path / json_name)
     if not isinstance(meta, dict) or "format_version" not in meta:
         raise ValueError(f"{path / json_name} is corrupt or not a saved {what}: it has no format_version")

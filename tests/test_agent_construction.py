@@ -4,9 +4,11 @@
 import gymnasium as gym
 import minari
 import pytest
+import torch
 from agent_job import TINY, tiny_episodes
 
 import pomdp_envs  # noqa: F401  (registers the ids)
+from baselines import TD3BC
 from futuredd_agent import DecisionDiffuser, FutureDD, FutureDDWithoutReturn
 from pomdp_envs import as_mask, get_mask
 
@@ -86,3 +88,20 @@ def test_the_fixed_variant_classes_build_save_and_load_as_their_variant(tmp_path
         FutureDDWithoutReturn.load(tmp_path / "dd")
     with pytest.raises(ValueError, match="DecisionDiffuser is FutureDD's 'dd' variant, not 'futuredd'"):
         DecisionDiffuser(env.observation_space, env.action_space, variant="futuredd", **TINY)
+
+
+def test_sb3_habits_get_errors_that_say_what_to_do_instead(tmp_path):
+    env = gym.make(D2)
+    with pytest.raises(TypeError, match=r"TD3BC learns offline, from data: it takes the masked observation space"):
+        TD3BC("MlpPolicy", env)
+    TD3BC(env.observation_space, env.action_space, batch_size=16).save(tmp_path / "td3bc")
+    with pytest.raises(ValueError, match=r"is not a saved FutureDD agent: it holds baseline.json, not agent.json"):
+        FutureDD.load(tmp_path / "td3bc")
+    assert TD3BC(env.observation_space, env.action_space, mask=D2).mask == get_mask(D2)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a torch without CUDA")
+def test_a_cuda_device_without_cuda_is_a_clear_error():
+    env = gym.make(D2)
+    with pytest.raises(ValueError, match=r"device 'cuda', but torch.cuda.is_available\(\) is False"):
+        FutureDD(env.observation_space, env.action_space, device="cuda", **TINY)
