@@ -15,6 +15,8 @@ import numpy as np
 import torch
 
 from futuredd_agent.checkpoint import (
+    BASELINE_JSON,
+    WEIGHTS,
     box_from_dict,
     box_to_dict,
     check_env_mask,
@@ -29,7 +31,6 @@ from futuredd_agent.checkpoint import (
 from offline_data.safe_io import atomic_path
 from offline_data.torch_state import restore_sb3_state, sb3_state
 
-WEIGHTS, BASELINE_JSON = "weights.safetensors", "baseline.json"
 TRAINER_TENSORS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
 FORMAT_VERSION = 1
 

@@ -211,8 +211,7 @@ class FutureDD:
             raise ValueError(f"total_steps must be an int >= 0 (every step the agent has trained, counted as a "
                              f"checkpoint resumes it); got {total_steps!r}")
         episodes = self.masked_episodes(dataset, mask)
-        if self.mask is None:  # an agent built from its spaces alone acts on the data's mask: record it
-            self.mask = self._data_mask(dataset, mask)[1]
+        data_mask = self._data_mask(dataset, mask)[1] if self.mask is None else None
         self._dataset_fingerprint = episodes_fingerprint(episodes)  # a training state records it
         checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         if checkpoint_dir is not None and log_dir is not None and (
@@ -229,6 +228,8 @@ class FutureDD:
             warnings.warn(f"the agent has trained {self.num_timesteps} steps, so learn(total_steps={total_steps}) "
                           f"trains none: total_steps counts every step (learn(data, {more}) trains {total_steps} "
                           f"more)", stacklevel=2)
+        if self.mask is None:  # an agent built from its spaces alone acts on the data's mask: record it
+            self.mask = data_mask
         if self.obs_normalizer is None:
             self.obs_normalizer = OBS_NORMALIZERS[self.config.obs_normalization].fit(
                 np.concatenate(episodes.observations))

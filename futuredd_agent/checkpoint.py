@@ -21,6 +21,9 @@ from safetensors.torch import load_file, save_file
 from offline_data.safe_io import recover
 
 WEIGHTS, AGENT_JSON = "weights.safetensors", "agent.json"
+BASELINE_JSON = "baseline.json"  # a saved baseline's (``baselines.persistence``)
+#: The JSON that names each kind of saved model.
+SAVED_MODEL_JSONS = {AGENT_JSON: "a FutureDD agent", BASELINE_JSON: "a baseline"}
 TRAINER_WEIGHTS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
 FORMAT_VERSION = 2  # 2: the banded future encoder
 
@@ -66,10 +69,10 @@ def open_saved(path: str | Path, json_name: str, what: str, format_version: int)
     path = recover(path)
     if not path.is_dir():
         raise FileNotFoundError(f"{path} is not a saved {what} (expected a directory with {json_name})")
-    others = sorted(p.name for p in path.glob("*.json") if p.name != json_name)
-    if not (path / json_name).is_file() and others:  # e.g. a baseline's baseline.json given to FutureDD.load
-        raise ValueError(f"{path} is not a saved {what}: it holds {', '.join(others)}, not {json_name} "
-                         f"(benchmarking.saved.load_model loads any saved model)")
+    other = next((name for name in SAVED_MODEL_JSONS if name != json_name and (path / name).is_file()), None)
+    if other is not None and not (path / json_name).is_file():  # e.g. a baseline given to FutureDD.load
+        raise ValueError(f"{path} is not a saved {what}: it holds {other} ({SAVED_MODEL_JSONS[other]}), not "
+                         f"{json_name}; benchmarking.saved.load_model loads either")
     meta = read_json(path / json_name)
     if not isinstance(meta, dict) or "format_version" not in meta:
         raise ValueError(f"{path / json_name} is corrupt or not a saved {what}: it has no format_version")

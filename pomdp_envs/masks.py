@@ -62,7 +62,8 @@ def _parse_items(text: str, layout: ObservationLayout) -> set[int]:
                 f"groups are {list(layout.group_names)}"
             ) from None
         if not span:
-            raise ValueError(f"mask range {item!r} runs backwards: write it low-high, e.g. '{hi}-{lo}'")
+            raise ValueError(f"mask range {item!r} runs backwards: write it low-high, "
+                             f"'{int(hi)}-{int(lo)}'")
         bad = [i for i in span if not 0 <= i < layout.size]
         if bad:
             raise ValueError(

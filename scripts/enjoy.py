@@ -108,8 +108,9 @@ def main(argv=None) -> int:
         print(f"{model_label(model)} from {args.model} on {env_id}{f' ({settings})' if settings else ''}: "
               f"{args.episodes} episode(s) from seed {args.seed}", flush=True)
         config = getattr(model, "config", None)
-        if args.stochastic and config is not None and config.plan_latent != "mean":
-            print(f"  note: --stochastic changes nothing for this agent (plan_latent={config.plan_latent!r})")
+        if args.stochastic and config is not None and (config.plan_latent != "mean" or not config.latent_dim):
+            why = f"plan_latent={config.plan_latent!r}" if config.latent_dim else "it has no latent"
+            print(f"  note: --stochastic changes nothing for this agent ({why})")
         refs = default_ref_scores(env_id)
 
         def normalize(ret: float) -> float | None:

@@ -59,6 +59,11 @@ def test_an_agent_built_from_spaces_records_the_mask_its_data_was_masked_with(tm
     assert other.observation_space.shape == env.observation_space.shape
     with pytest.raises(ValueError, match="masked 'D2' of Hopper"):
         FutureDD.load(tmp_path / "agent", env=other)
+    failed = FutureDD(env.observation_space, env.action_space, **TINY)
+    with pytest.raises(ValueError, match="is inside checkpoint_dir"):
+        failed.learn(tiny_episodes(), total_steps=1, progress_bar=False, mask=D2, checkpoint_dir=tmp_path / "c",
+                     log_dir=tmp_path / "c" / "log")
+    assert failed.mask is None  # a learn that trained nothing records nothing
     unmasked = FutureDD(gym.make("pomdp_envs/Hopper-F-v0").observation_space, env.action_space, **TINY)
     unmasked.learn(tiny_episodes(), total_steps=1, progress_bar=False)  # full states, no mask: nothing to record
     assert unmasked.mask is None
@@ -95,8 +100,13 @@ def test_sb3_habits_get_errors_that_say_what_to_do_instead(tmp_path):
     with pytest.raises(TypeError, match=r"TD3BC learns offline, from data: it takes the masked observation space"):
         TD3BC("MlpPolicy", env)
     TD3BC(env.observation_space, env.action_space, batch_size=16).save(tmp_path / "td3bc")
-    with pytest.raises(ValueError, match=r"is not a saved FutureDD agent: it holds baseline.json, not agent.json"):
+    with pytest.raises(ValueError, match=r"is not a saved FutureDD agent: it holds baseline.json \(a baseline\), "
+                                         r"not agent.json; benchmarking.saved.load_model loads either"):
         FutureDD.load(tmp_path / "td3bc")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "index.json").write_text("{}")  # e.g. the export root: no model at all
+    with pytest.raises(FileNotFoundError, match="missing agent.json"):
+        FutureDD.load(tmp_path / "other")
     assert TD3BC(env.observation_space, env.action_space, mask=D2).mask == get_mask(D2)
 
 

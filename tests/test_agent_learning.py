@@ -4,7 +4,8 @@ is clearly above a uniform-random policy's on the same masked env and seeds.
 The short CI run learns from rollouts of the first shipped behaviour checkpoint
 (20k SAC steps; its episodes return about 213 and last about 100 steps), which
 later training never changes. Measured here: over these 5 seeds and a 100-step
-limit the random policy returned 28 and FutureDD-cpu after 600 steps 193. Beating
+limit the random policy returned 28 and FutureDD-cpu after 600 steps 193 (216.8
+under the preset of 2026-12-18). Beating
 random is not enough: Hopper pays 1 a step for staying up, so the constant zero
 action returns 98 here (3x random is 84). The bar is 70% of the data's return
 (about 149), above the zero action and far below the agent.

@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
 from scripts_module import load_script
 
@@ -98,12 +99,34 @@ def test_enjoy_records_one_mp4_per_episode(saved, tmp_path, capsys):
         assert count_frames_and_secs(str(path))[0] == steps + 1  # the reset frame, then one per step
 
 
-def test_enjoy_names_the_variant_and_says_when_stochastic_changes_nothing(saved, capsys):
+def test_play_reports_each_episode_as_it_ends(saved):
+    """The callback runs between episodes, so a long run shows progress: episode 0's line before episode 1 starts."""
+    events = []
+
+    class Recorder:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            if episode_start[0]:
+                events.append("start")
+            return np.zeros(gym.make(D2).action_space.shape, np.float32), state
+
+    env = gym.make(D2, max_episode_steps=3)
+    returns, lengths = enjoy.play(Recorder(), env, 2, seed=0, on_episode=lambda i, r, n: events.append((i, n)))
+    assert events == ["start", (0, 3), "start", (1, 3)] and lengths == [3, 3] and len(returns) == 2
+
+
+def test_enjoy_names_the_variant_and_says_when_stochastic_changes_nothing(saved, capsys, hopper_random_episodes,
+                                                                          tmp_path):
     assert enjoy.main([str(saved / "futuredd"), "--max-steps", "2", "--stochastic"]) == 0
     out = capsys.readouterr().out
     assert out.startswith(f"FutureDD from {saved / 'futuredd'}")  # the default variant, unnamed
     assert "note: --stochastic changes nothing for this agent (plan_latent='sample')" in out
     assert len(_episode_lines(out)) == 1
     env = gym.make(D2)
-    dd = FutureDD(env.observation_space, env.action_space, variant="dd", mask=get_mask(D2))
+    dd = FutureDD(env.observation_space, env.action_space, variant="dd", mask=get_mask(D2), plan_latent="mean",
+                  seed=0)
     assert enjoy.model_label(dd) == "FutureDD (variant 'dd')"
+    dd.learn(hopper_random_episodes[:2], total_steps=1, progress_bar=False)
+    dd.save(tmp_path / "dd")
+    assert enjoy.main([str(tmp_path / "dd"), "--max-steps", "2", "--stochastic"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("FutureDD (variant 'dd') from") and "changes nothing for this agent (it has no latent)" in out

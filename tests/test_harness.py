@@ -151,3 +151,10 @@ def test_envs_that_end_at_different_steps_are_reset_mid_evaluation_with_the_next
         if playing == [None, None]:
             break
     assert resets == 3 and not start.all()
+
+
+def test_reference_scores_are_d4rls_published_constants():
+    """The one place the numbers are written twice, on purpose: a spec pin against d4rl/infos.py's
+    REF_MIN_SCORE / REF_MAX_SCORE (the same for v0-v2), so a typo in offline_data/references.py cannot pass."""
+    assert D4RL_REF_SCORES == {"Hopper": (-20.272305, 3234.3), "HalfCheetah": (-280.178953, 12135.0),
+                               "Walker2d": (1.629008, 4592.3), "Ant": (-325.6, 3879.7)}

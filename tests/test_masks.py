@@ -233,8 +233,8 @@ def test_dm_control_p_and_v_partition_the_kinematic_keys_with_the_readme_counts(
 
 @pytest.mark.parametrize("task", [t for t, b in pomdp_envs.BASE_TASKS.items() if b.family == MUJOCO])
 def test_position_and_velocity_presets_partition_the_joint_state(task):
-    """Read from the simulator, not the layout: V is every dim that moves with qvel and P every dim that moves
-    with qpos alone; a velocity dim that also moves with qpos (a contact force, cinert) belongs to neither."""
+    """Read from the simulator, not the layout: V is one dim per qvel dof, each moving with qvel and not with qpos;
+    P's dims move with qpos alone. Other dims (Ant's and Humanoid's cinert, cvel, contact forces) are in neither."""
     sim = Simulator(task)
     try:
         p = set(ObservationMask.resolve("P", sim.layout).kept)
@@ -250,7 +250,7 @@ def test_position_and_velocity_presets_partition_the_joint_state(task):
 
         def moved(after):
             return {i for i in range(len(before)) if not np.isclose(before[i], after[i], rtol=0, atol=1e-9)}
-        assert v <= moved(by_qvel) and not v & moved(by_qpos)
+        assert len(v) == sim.model.nv and v <= moved(by_qvel) and not v & moved(by_qpos)
         assert p <= moved(by_qpos) and not p & moved(by_qvel)
     finally:
         sim.close()
@@ -303,7 +303,8 @@ def test_apply_rejects_states_of_the_wrong_size():
         ({"noise_std": -1.0}, r"noise_std must be a finite number >= 0"),
         ({"task": "Hopperr"}, r"unknown base task 'Hopperr'.*'Hopper'"),
         ({"mask": "drop:5-"}, r"cannot read mask item '5-'"),
-        ({"mask": "keep:4-0"}, r"mask range '4-0' runs backwards: write it low-high, e.g. '0-4'"),
+        ({"mask": "keep:4-0"}, r"mask range '4-0' runs backwards: write it low-high, '0-4'"),
+        ({"mask": "keep: 5 - 2"}, r"mask range '5 - 2' runs backwards: write it low-high, '2-5'"),
         ({"dropout_prob": None}, r"dropout_prob must be a number; got None"),
         ({"flicker_prob": "often"}, r"flicker_prob must be a number; got 'often'"),
     ],
