@@ -447,6 +447,10 @@ class FutureDD:
 
     def _check_observation(self, observation) -> tuple[np.ndarray, bool]:
         dim = self.observation_space.shape[0]
+        if isinstance(observation, dict):  # e.g. the mazes' {"observation", "achieved_goal", "desired_goal"}
+            raise ValueError(f"FutureDD plans on flat observations of {dim} dims; got a dict with keys "
+                             f"{sorted(observation)} (wrap a dict env in gymnasium.wrappers.FlattenObservation, or "
+                             f"pass the masked key's array)")
         obs = np.asarray(observation)
         if obs.dtype.kind not in "fiu":
             raise ValueError(f"expected a float observation array; got dtype {obs.dtype}")

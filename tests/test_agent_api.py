@@ -328,6 +328,8 @@ def test_save_refuses_to_delete_files_it_did_not_write(trained, tmp_path):
         (np.full(9, np.nan), "NaN or inf"),
         (np.array([np.inf] + [0.0] * 8), "NaN or inf"),
         (np.zeros((0, 9)), "n_envs >= 1"),
+        ({"observation": np.zeros(9), "desired_goal": np.zeros(2)}, r"flat observations of 9 dims; got a dict with "
+                                                                      r"keys \['desired_goal', 'observation'\]"),
     ],
 )
 def test_predict_rejects_bad_observations(trained, observation, message):
