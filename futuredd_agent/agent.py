@@ -168,6 +168,10 @@ class FutureDD:
     def masked_episodes(self, dataset, mask=None) -> Episodes:
         """``dataset`` (what ``learn`` accepts) as episodes of the observations this agent acts on: full-state
         data is masked with ``mask``, by default the agent's own; already masked data is taken as it is."""
+        return self._episodes_and_mask(dataset, mask)[0]
+
+    def _episodes_and_mask(self, dataset, mask) -> tuple[Episodes, Any]:
+        """``masked_episodes``, and the data's mask (None where it records none), resolved once."""
         from futuredd_agent.checkpoint import check_same_mask
 
         already_masked, data_mask = self._data_mask(dataset, mask)
@@ -177,7 +181,7 @@ class FutureDD:
                              f"{episodes.action_dim}; the agent expects {self.observation_space.shape[0]} and "
                              f"{self.action_space.shape[0]} (is the mask right?)")
         check_same_mask(self.mask, data_mask, "the agent acts on observations masked", "the dataset")  # other dims?
-        return episodes
+        return episodes, data_mask
 
     def _data_mask(self, dataset, mask):
         """Whether ``dataset`` is already masked, and its mask: a ``MaskedDataset`` records it (``Episodes`` do
@@ -210,8 +214,7 @@ class FutureDD:
         if not isinstance(total_steps, (int, np.integer)) or isinstance(total_steps, bool) or total_steps < 0:
             raise ValueError(f"total_steps must be an int >= 0 (every step the agent has trained, counted as a "
                              f"checkpoint resumes it); got {total_steps!r}")
-        episodes = self.masked_episodes(dataset, mask)
-        data_mask = self._data_mask(dataset, mask)[1] if self.mask is None else None
+        episodes, data_mask = self._episodes_and_mask(dataset, mask)
         self._dataset_fingerprint = episodes_fingerprint(episodes)  # a training state records it
         checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         if checkpoint_dir is not None and log_dir is not None and (
