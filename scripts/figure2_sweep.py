@@ -4,6 +4,7 @@ seed-major sweep.
     nohup python scripts/figure2_sweep.py --save-agents runs/figure2/agents > figure2.log 2>&1 &
     python scripts/figure2_sweep.py --finish-by 17:40 ...   # start no run that would end after 17:40
     python scripts/figure2_sweep.py --left                   # what is left, by method and mask
+    python scripts/figure2_sweep.py --methods futuredd --tasks HalfCheetah --kinds medium-expert --seeds 1 2 3 4
 
 Rerun the same line to resume: finished runs are skipped and a cut-off run resumes from its
 checkpoint. Absent datasets are collected first; the table and plots are rendered at the end.
@@ -15,7 +16,7 @@ import argparse
 import sys
 from collections import Counter
 
-from benchmarking.figure2 import BASELINES, DIFFUSION, ONLINE_METHOD, SEEDS, TASKS, figure2_specs
+from benchmarking.figure2 import BASELINES, DIFFUSION, KINDS, ONLINE_METHOD, SEEDS, TASKS, figure2_specs
 from benchmarking.runs import finished
 from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
 from pomdp_envs.cli import HelpFormatter
@@ -29,6 +30,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--methods", nargs="+", default=list(methods), choices=methods,
                         help="only these methods' runs of the grid (DD on F with dd), e.g. the baselines alone "
                              "while a change to the diffusion methods is being decided")
+    parser.add_argument("--kinds", nargs="+", default=None, choices=KINDS,
+                        help="only the offline runs on these datasets, to fill one cell's seeds first; the online "
+                             "runs, which have no dataset, are left out (default: every dataset and the online "
+                             "runs)")
     parser.add_argument("--out", default="results/figure2", help="results directory (one JSON per run)")
     parser.add_argument("--save-agents", default="runs/figure2/agents",
                         help="keep every run's trained agent under this folder, as <folder>/<run id>")
@@ -46,7 +51,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def specs_of(args: argparse.Namespace):
-    return [spec for spec in figure2_specs(args.tasks, args.seeds) if spec.method in args.methods]
+    return [spec for spec in figure2_specs(args.tasks, args.seeds)
+            if spec.method in args.methods and (args.kinds is None or spec.kind in args.kinds)]
 
 
 def print_left(specs, out, shown: int = 10) -> None:

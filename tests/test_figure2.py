@@ -50,6 +50,15 @@ def test_the_sweep_script_can_run_some_methods_of_the_grid_alone():
     assert baselines == [s for s in everything if s.method in figure2.BASELINES and s.seed == 1] and baselines
 
 
+def test_the_sweep_script_can_fill_one_datasets_cells_first():
+    script = load_script("scripts/figure2_sweep.py")
+    everything = script.specs_of(script.parse_args([]))
+    kind = figure2.KINDS[-1]
+    one = script.specs_of(script.parse_args(["--methods", "futuredd", figure2.ONLINE_METHOD, "--kinds", kind]))
+    assert one == [s for s in everything if s.method == "futuredd" and s.kind == kind]
+    assert len(one) == len(figure2.TASKS) * len(figure2.SEEDS)  # and no online run, which has no dataset
+
+
 def test_left_lists_the_runs_without_a_result_and_marks_those_that_resume(tmp_path, capsys):
     from dataclasses import asdict
 
