@@ -25,7 +25,7 @@ from baselines.persistence import (
     saved_mask,
 )
 from futuredd_agent.agent import init_callback
-from futuredd_agent.checkpoint import check_same_mask, read_json, refuse_overtrained
+from futuredd_agent.checkpoint import check_same_mask, env_spaces_and_mask, read_json, refuse_overtrained
 from offline_data.loading import MaskedDataset, load_masked
 from offline_data.safe_io import recover
 
@@ -68,15 +68,15 @@ class OfflineAlgorithm:
     and data or an env masked otherwise is refused.
     """
 
-    def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box, *, seed: int = 0,
+    def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box | None = None, *, seed: int = 0,
                  normalize_observations: bool = True, device: str = "cpu", mask=None, **kwargs: Any):
         from pomdp_envs import as_mask
 
         if not isinstance(observation_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
             raise TypeError(f"{type(self).__name__} learns offline, from data: it takes the masked observation space "
                             f"and the action space, {type(self).__name__}(env.observation_space, env.action_space), "
-                            f"not SB3's (policy, env); got {type(observation_space).__name__}, "
-                            f"{type(action_space).__name__}")
+                            f"not SB3's (policy, env), or {type(self).__name__}.from_env(env) for an env's spaces "
+                            f"and mask; got {type(observation_space).__name__}, {type(action_space).__name__}")
         mask = as_mask(mask)
         if mask is not None and len(mask.kept) != observation_space.shape[0]:
             raise ValueError(f"mask keeps {len(mask.kept)} dims but observation_space has {observation_space.shape[0]}")
@@ -91,6 +91,13 @@ class OfflineAlgorithm:
         self.obs_mean = np.zeros(observation_space.shape, dtype=np.float64)
         self.obs_std = np.ones(observation_space.shape, dtype=np.float64)
         self.set_logger(Logger(folder=None, output_formats=[]))
+
+    @classmethod
+    def from_env(cls, env: gym.Env, **kwargs: Any):
+        """A model for ``env``: its spaces, and the mask it applies (None for an env that masks
+        nothing); a vector env's single spaces."""
+        observation_space, action_space, mask = env_spaces_and_mask(env)
+        return cls(observation_space, action_space, mask=mask, **kwargs)
 
     # ---------------------------------------------------------------- learning
     def learn(self, dataset, total_steps: int, callback=None, progress_bar: bool = True, mask=None,

@@ -29,8 +29,9 @@ from offline_data.safe_io import recover
 class OfflineSAC(OfflineAlgorithm, SAC):
     """SB3's SAC, trained only from the dataset."""
 
-    def __init__(self, observation_space, action_space, **kwargs: Any):
-        kwargs.setdefault("target_entropy", _auto_entropy(action_space))  # SB3 would read it from the env
+    def __init__(self, observation_space, action_space=None, **kwargs: Any):
+        if isinstance(action_space, gym.spaces.Box):  # SB3 would read it from the env
+            kwargs.setdefault("target_entropy", _auto_entropy(action_space))
         super().__init__(observation_space, action_space, **kwargs)
 
 

@@ -24,7 +24,7 @@ class TD3BC(OfflineAlgorithm, TD3):
     """Defaults are TD3+BC's paper settings: alpha 2.5, batch 256, lr 3e-4, policy delay 2,
     target noise 0.2 clipped at 0.5, tau 0.005, gamma 0.99, 256x256 networks."""
 
-    def __init__(self, observation_space, action_space, *, alpha: float | None = 2.5, seed: int = 0,
+    def __init__(self, observation_space, action_space=None, *, alpha: float | None = 2.5, seed: int = 0,
                  normalize_observations: bool = True, device: str = "cpu", **kwargs: Any):
         if alpha is not None and not (np.isfinite(alpha) and alpha >= 0):
             raise ValueError(f"alpha must be a non-negative number or None (plain TD3); got {alpha}")

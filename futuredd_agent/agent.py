@@ -23,6 +23,7 @@ from futuredd_agent.checkpoint import (
     WEIGHTS,
     box_from_dict,
     box_to_dict,
+    env_spaces_and_mask,
     load_state_strict,
     open_saved,
     read_json,
@@ -74,11 +75,15 @@ class FutureDD:
     #: The variant every agent of the class is; None: any, ``variant`` (default "futuredd") says which.
     fixed_variant: str | None = None
 
-    def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box,
+    def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box | None = None,
                  config: str | FutureDDConfig = "cpu", variant: str | None = None, seed: int = 0,
                  device: str = "cpu", mask=None, **overrides):
         from pomdp_envs import as_mask
 
+        if isinstance(observation_space, (gym.Env, str)) or action_space is None:
+            raise TypeError(f"{type(self).__name__} takes the masked observation space and the action space, "
+                            f"{type(self).__name__}(env.observation_space, env.action_space, mask=...), not SB3's "
+                            f"(policy, env); {type(self).__name__}.from_env(env) takes both and the mask from an env")
         box_to_dict(observation_space), box_to_dict(action_space)  # validates both
         variant = self._variant(variant)
         mask = as_mask(mask)
@@ -123,6 +128,13 @@ class FutureDD:
         if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
             raise ValueError(f"FutureDD needs a bounded action space; got {space}")
         return Normalizer(space.low.astype(np.float32), space.high.astype(np.float32))
+
+    @classmethod
+    def from_env(cls, env: gym.Env, **kwargs) -> FutureDD:
+        """An agent for ``env``: its spaces, and the mask it applies (None for an env that masks
+        nothing); a vector env's single spaces."""
+        observation_space, action_space, mask = env_spaces_and_mask(env)
+        return cls(observation_space, action_space, mask=mask, **kwargs)
 
     @classmethod
     def from_dataset(cls, dataset, mask=None, config: str | FutureDDConfig = "cpu", variant: str | None = None,

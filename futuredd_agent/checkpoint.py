@@ -117,6 +117,15 @@ def env_mask(env):
     return None
 
 
+def env_spaces_and_mask(env) -> tuple[gym.spaces.Space, gym.spaces.Space, Any]:
+    """The observation and action spaces of one step of ``env`` (a vector env's single ones) and its mask: what
+    ``from_env`` builds a model from."""
+    if not hasattr(env, "observation_space"):
+        raise TypeError(f"expected a gymnasium env or a vector env; got {type(env).__name__}")
+    return (getattr(env, "single_observation_space", env.observation_space),
+            getattr(env, "single_action_space", env.action_space), env_mask(env))
+
+
 def check_same_mask(expected, actual, expected_what: str, actual_what: str) -> None:
     """``ValueError`` naming both masks when two known masks give different observations; either may be None
     (unknown), and then only the shapes are checked, elsewhere."""

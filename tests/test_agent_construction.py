@@ -8,7 +8,7 @@ import torch
 from agent_job import TINY, tiny_episodes
 
 import pomdp_envs  # noqa: F401  (registers the ids)
-from baselines import TD3BC
+from baselines import TD3BC, OfflineSAC
 from futuredd_agent import DecisionDiffuser, FutureDD, FutureDDWithoutReturn
 from pomdp_envs import as_mask, get_mask
 
@@ -99,6 +99,10 @@ def test_sb3_habits_get_errors_that_say_what_to_do_instead(tmp_path):
     env = gym.make(D2)
     with pytest.raises(TypeError, match=r"TD3BC learns offline, from data: it takes the masked observation space"):
         TD3BC("MlpPolicy", env)
+    for call in (lambda: FutureDD(env), lambda: FutureDD("MlpPolicy", env), lambda: TD3BC(env),
+                 lambda: OfflineSAC(env)):
+        with pytest.raises(TypeError, match=r"\.from_env\(env\)"):
+            call()
     TD3BC(env.observation_space, env.action_space, batch_size=16).save(tmp_path / "td3bc")
     with pytest.raises(ValueError, match=r"is not a saved FutureDD agent: it holds baseline.json \(a baseline\), "
                                          r"not agent.json; benchmarking.saved.load_model loads either"):
@@ -115,3 +119,19 @@ def test_a_cuda_device_without_cuda_is_a_clear_error():
     env = gym.make(D2)
     with pytest.raises(ValueError, match=r"device 'cuda', but torch.cuda.is_available\(\) is False"):
         FutureDD(env.observation_space, env.action_space, device="cuda", **TINY)
+
+
+def test_from_env_takes_the_spaces_and_the_mask_the_env_applies():
+    masked, full = gym.make(D2), gym.make("pomdp_envs/Hopper-v0", mask="drop:0,1")
+    for cls in (FutureDD, DecisionDiffuser, TD3BC):
+        kwargs = TINY if cls is not TD3BC else {"batch_size": 16}
+        agent = cls.from_env(masked, **kwargs)
+        assert agent.mask == get_mask(D2) and agent.observation_space == masked.observation_space
+        assert agent.action_space == masked.action_space
+        assert cls.from_env(full, **kwargs).mask == full.get_wrapper_attr("observation_mask") != get_mask(D2)
+    unmasked = gym.make("Hopper-v5")
+    assert FutureDD.from_env(unmasked, **TINY).mask is None
+    vector = FutureDD.from_env(gym.make_vec(D2, num_envs=2), **TINY)
+    assert vector.mask == get_mask(D2) and vector.observation_space == masked.observation_space
+    with pytest.raises(TypeError, match="expected a gymnasium env or a vector env; got str"):
+        FutureDD.from_env(D2, **TINY)
