@@ -273,6 +273,9 @@ def test_random_mask_is_fixed_by_mask_seed_through_gym_make(make):
              for s in (5, 5, 6)]
     assert masks[0] == masks[1]
     assert masks[0].dropped != masks[2].dropped
+    for mask in ("D2", "drop:0", None):  # a seed that would pick nothing is refused rather than ignored
+        with pytest.raises(ValueError, match=r"mask_seed=1 picks the dims of 'random:<K>' only"):
+            make("pomdp_envs/Hopper-v0", mask=mask, mask_seed=1)
 
 
 def test_mask_round_trips_through_json_dict():
