@@ -337,7 +337,3 @@ def preset_differences_table(preset: str = "cpu", reference: str = "paper") -> s
     lines = [f"| field | {reference} | {preset} |", "|---|---|---|"]
     lines += [f"| `{name}` | {theirs} | {ours} |" for name, theirs, ours in preset_differences(preset, reference)]
     return "\n".join(lines)
-
-
-if __name__ == "__main__":  # python -m futuredd_agent.config: how the cpu preset departs from the paper's
-    print(preset_differences_table())

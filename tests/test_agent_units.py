@@ -2,6 +2,8 @@
 
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -370,7 +372,10 @@ def test_the_readme_lists_how_cpu_departs_from_paper_as_the_presets_say():
 
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     indented = "\n".join("  " + line for line in preset_differences_table().splitlines())
-    assert indented in readme, "README's cpu-vs-paper table is stale: paste `python -m futuredd_agent.config`"
+    assert indented in readme, "README's cpu-vs-paper table is stale: paste `python -m futuredd_agent`"
+    printed = subprocess.run([sys.executable, "-W", "error", "-m", "futuredd_agent"], capture_output=True, text=True,
+                             check=True)
+    assert printed.stdout.strip() == preset_differences_table() and not printed.stderr
 
 
 def _flipped_angle_data(n=4000, seed=0):
