@@ -111,9 +111,10 @@ def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: 
     return outcome
 
 
-def finish_time(text: str) -> float:
+def finish_time(text: str, now: float | None = None) -> float:
     """``HH:MM`` (the machine's local time: today or, once past, tomorrow; at most 12 hours ahead, as a session's
-    end is) or an ISO date and time, as epoch seconds."""
+    end is) or an ISO date and time, as epoch seconds. ``now``: epoch seconds (default: the clock). Hours ahead
+    are counted on epoch seconds, so a change to or from summer time between now and then counts as it is."""
     try:
         clock = datetime.strptime(text, "%H:%M").time()
     except ValueError:
@@ -121,13 +122,16 @@ def finish_time(text: str) -> float:
             return datetime.fromisoformat(text).timestamp()
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected HH:MM or an ISO date and time; got {text!r}") from None
-    now = datetime.now()
-    moment = datetime.combine(now.date(), clock)
-    moment = moment if moment > now else moment + timedelta(days=1)
-    if moment - now > timedelta(hours=12):
+    now = time.time() if now is None else now
+    today = datetime.fromtimestamp(now).date()
+    moment = datetime.combine(today, clock)
+    if moment.timestamp() <= now:
+        moment = datetime.combine(today + timedelta(days=1), clock)
+    ahead = moment.timestamp() - now
+    if ahead > 12 * 3600:
         raise argparse.ArgumentTypeError(
-            f"{text} is {(moment - now).total_seconds() / 3600:.1f} hours ahead (the machine's time is "
-            f"{now:%H:%M}); give a time within 12 hours, or an ISO date and time such as {moment:%Y-%m-%dT%H:%M}")
+            f"{text} is {ahead / 3600:.1f} hours ahead (the machine's time is {datetime.fromtimestamp(now):%H:%M}); "
+            f"give a time within 12 hours, or an ISO date and time such as {moment:%Y-%m-%dT%H:%M}")
     return moment.timestamp()
 
 

@@ -116,18 +116,36 @@ def test_a_run_is_priced_by_this_machines_recent_runs_that_counted_every_attempt
 
 def test_finish_time_reads_a_clock_time_within_12_hours_and_an_iso_time_as_given():
     import argparse
-    from datetime import datetime, timedelta
+    from datetime import datetime
 
-    soon = datetime.now() + timedelta(minutes=2)
-    assert 0 < sweep.finish_time(soon.strftime("%H:%M")) - time.time() <= 180
-    in_11_hours = datetime.now() + timedelta(hours=11)
-    assert 10.9 * 3600 < sweep.finish_time(in_11_hours.strftime("%H:%M")) - time.time() <= 11 * 3600 + 60
-    past = datetime.now() - timedelta(minutes=2)  # tomorrow's is a day ahead: a mistake, said so
-    with pytest.raises(argparse.ArgumentTypeError, match="hours ahead"):
-        sweep.finish_time(past.strftime("%H:%M"))
+    now = datetime(2030, 1, 2, 10, 0).timestamp()  # the machine's local time, as HH:MM is read
+    assert sweep.finish_time("10:02", now) == now + 120
+    assert sweep.finish_time("21:00", now) == now + 11 * 3600
+    assert sweep.finish_time("09:00", datetime(2030, 1, 2, 23, 0).timestamp()) == datetime(2030, 1, 3, 9).timestamp()
+    with pytest.raises(argparse.ArgumentTypeError, match="24.0 hours ahead"):  # tomorrow's: a mistake, said so
+        sweep.finish_time("09:58", now)
     assert sweep.finish_time("2030-01-02T03:04:05") == datetime(2030, 1, 2, 3, 4, 5).timestamp()
     with pytest.raises(argparse.ArgumentTypeError, match="HH:MM"):
         sweep.finish_time("5pm")
+
+
+def test_finish_time_counts_the_hours_a_change_from_summer_time_adds(monkeypatch):
+    """Berlin leaves summer time at 03:00 on 2030-10-27: from midnight, 11:45 is 12.75 hours ahead, not 11.75."""
+    import argparse
+    from datetime import datetime
+
+    if not Path("/usr/share/zoneinfo/Europe/Berlin").exists():
+        pytest.skip("no tz database on this machine")
+    monkeypatch.setenv("TZ", "Europe/Berlin")
+    time.tzset()
+    try:
+        midnight = datetime(2030, 10, 27, 0, 0).timestamp()
+        assert sweep.finish_time("10:45", midnight) == midnight + 11.75 * 3600
+        with pytest.raises(argparse.ArgumentTypeError, match="12.8 hours ahead"):
+            sweep.finish_time("11:45", midnight)
+    finally:
+        monkeypatch.undo()
+        time.tzset()
 
 
 def test_a_result_written_after_the_sweep_began_is_neither_retrained_nor_replaced(tiny_hopper, tmp_path):
