@@ -1,6 +1,6 @@
 """Stochastic observation corruptions: Gaussian noise, per-dim dropout, flicker.
 
-The same object corrupts online (the wrapper passes the env's ``np_random``) and
+The same object corrupts online (the wrapper passes a generator that ``reset(seed=...)`` seeds) and
 offline (pass any seeded generator); the leading axes of an array are a batch.
 """
 

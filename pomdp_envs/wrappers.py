@@ -44,9 +44,14 @@ class MaskObservation(gym.ObservationWrapper):
         return self.observation_mask.apply(observation)
 
 
+#: The spawn key of the corruption's generator: a stream of its own beside the env's ``np_random`` of the same seed.
+CORRUPTION_STREAM = 1
+
+
 class CorruptObservation(gym.ObservationWrapper):
-    """Apply an :class:`ObservationCorruption`, drawing from the env's ``np_random``,
-    so that ``reset(seed=...)`` reproduces every draw."""
+    """Apply an :class:`ObservationCorruption`, drawing from a generator of its own that
+    ``reset(seed=...)`` seeds, so that the seed reproduces every draw and the draws leave
+    the env's ``np_random`` (its initial states) as the uncorrupted env's."""
 
     def __init__(self, env: gym.Env, corruption: ObservationCorruption, key: str | None = None):
         super().__init__(env)
@@ -60,8 +65,18 @@ class CorruptObservation(gym.ObservationWrapper):
             low, high = np.minimum(low, 0), np.maximum(high, 0)
         corrupted = spaces.Box(low, high, dtype=box.dtype)
         self.observation_space = _with_box(env.observation_space, key, corrupted)
+        self._rng: np.random.Generator | None = None
+
+    def reset(self, *, seed: int | None = None, options=None):
+        if seed is not None:
+            self._rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(CORRUPTION_STREAM,)))
+        elif self._rng is None:  # never seeded: fresh entropy, as Gymnasium's own np_random
+            self._rng = np.random.default_rng()
+        return super().reset(seed=seed, options=options)
 
     def observation(self, observation):
+        if self._rng is None:
+            raise gym.error.ResetNeeded("call reset before step: the corruption's generator is seeded there")
         if self._key is None:
-            return self.corruption.apply(observation, self.np_random)
-        return {**observation, self._key: self.corruption.apply(observation[self._key], self.np_random)}
+            return self.corruption.apply(observation, self._rng)
+        return {**observation, self._key: self.corruption.apply(observation[self._key], self._rng)}

@@ -40,11 +40,7 @@ def _episode(env, seed):
 
 
 def _paired(make, n_episodes=20, **corruption):
-    """Clean and corrupted observations of the same seeded Hopper episodes.
-
-    Each episode is reseeded, because corruption draws advance the env's
-    ``np_random`` and so change later initial states.
-    """
+    """Clean and corrupted observations of the same seeded Hopper episodes."""
     clean_env, corrupt_env = make("pomdp_envs/Hopper-v0"), make("pomdp_envs/Hopper-v0", **corruption)
     clean = [o for seed in range(n_episodes) for o in _episode(clean_env, seed)]
     corrupted = [o for seed in range(n_episodes) for o in _episode(corrupt_env, seed)]
@@ -75,6 +71,25 @@ def test_flicker_zeroes_whole_observations(make):
     blank = np.all(flickered == 0, axis=1)
     assert blank.mean() == pytest.approx(0.5, abs=0.1)
     np.testing.assert_array_equal(flickered[~blank], clean[~blank])
+
+
+def test_corruption_draws_leave_the_envs_initial_states_as_the_clean_envs_and_the_seed_reproduces_them(make):
+    clean, noisy = make("pomdp_envs/Hopper-v0"), make("pomdp_envs/Hopper-v0", noise_std=0.1, flicker_prob=0.3)
+    runs = []
+    for _ in range(2):
+        observations, states = [], []
+        for env in (clean, noisy):
+            env.reset(seed=7)
+            env.action_space.seed(7)
+            for _ in range(3):  # unseeded resets after a seeded one: the env's own stream goes on
+                for _ in range(5):
+                    observations.append(env.step(env.action_space.sample())[0])
+                env.reset()
+                states.append(env.unwrapped.data.qpos.copy())
+        np.testing.assert_array_equal(states[:3], states[3:])  # noisy draws left the initial states alone
+        runs.append(np.array(observations))
+    np.testing.assert_array_equal(runs[0], runs[1])  # reset(seed=7) reproduces every draw
+    assert not np.array_equal(runs[0][:15], runs[0][15:])  # and the noisy env's observations are noisy
 
 
 def test_maze_corruption_leaves_goal_keys_alone(make):
