@@ -45,7 +45,7 @@ class FutureDDConfig:
     log_std_max: float = 2.0
     beta: float = 0.1  # weight of KL(q || N(0, I))
     detach_latent: bool = False  # stop L_diff and L_inv gradients at z
-    # Beyond the paper: each is off in the paper preset (README, "The latent study").
+    # Beyond the paper: each is off in the paper preset (docs/studies.md, "The latent study").
     # "obs": only the observation channels of history rows are in-painted; their z channels are noised and denoised
     # with the plan, so planning infers z from the observed history and never asks the prior for it.
     latent_inpaint: str = "full"
@@ -76,7 +76,7 @@ class FutureDDConfig:
     # How observations map onto the diffusion's [-1, 1]. "limits": each dim's data [min, max] (Diffuser's; the
     # default, so that a config saved before the field existed keeps its meaning). "cdf": each dim's empirical CDF
     # (Decision Diffuser's released code; both presets'), which a rare tail such as a flipped HalfCheetah's root
-    # angle cannot squeeze the common values by (README, "The observation normalizer").
+    # angle cannot squeeze the common values by (docs/studies.md, "The observation normalizer").
     obs_normalization: str = "limits"
     # Diffusion over s = (o, z), temporal U-Net with classifier-free return guidance.
     diffusion_steps: int = 20

@@ -5,8 +5,8 @@ x_k is all noise and eps is x_k itself, on white noise of a task's channel count
     python scripts/unet_capacity.py --channels 17 --widths 32 --steps 300   # a quick look
 
 A channel a net cannot pass shows an error near 1 (that of predicting 0). No dataset is read: this tests the
-architecture alone (README, "The U-Net's full skip"). One JSON per (channels, width, full skip, seed) under ``--out``,
-skipped on a rerun, and ``table.md``.
+architecture alone (docs/studies.md, "The U-Net's full skip"). One JSON per (channels, width, full skip, seed)
+under ``--out``, skipped on a rerun, and ``table.md``.
 """
 
 from __future__ import annotations

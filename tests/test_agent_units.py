@@ -446,7 +446,7 @@ def test_obs_normalization_is_checked_and_both_presets_use_decision_diffusers_cd
 
 def test_the_full_skip_lets_a_narrow_unet_pass_eps_through():
     """Diffuser's U-Net drops its first stage's features, so everything it outputs has passed the down-sampled
-    stages: with more channels than those hold, it cannot learn eps ~ x_k (README, "The U-Net's full skip")."""
+    stages: with more channels than those hold, it cannot learn eps ~ x_k (docs/studies.md, "The U-Net's full skip")."""
     errors = {skip: UNET_CAPACITY.channel_errors(12, 16, skip, steps=120, seed=0, batch=32, horizon=8,
                                                  learning_rate=1e-3).mean() for skip in (False, True)}
     assert errors[True] < 0.7 * errors[False], errors
