@@ -96,7 +96,7 @@ class OfflineAlgorithm:
     def from_env(cls, env: gym.Env, **kwargs: Any):
         """A model for ``env``: its spaces, and the mask it applies (None for an env that masks
         nothing); a vector env's single spaces."""
-        observation_space, action_space, mask = env_spaces_and_mask(env)
+        observation_space, action_space, mask = env_spaces_and_mask(env, kwargs)
         return cls(observation_space, action_space, mask=mask, **kwargs)
 
     # ---------------------------------------------------------------- learning

@@ -133,7 +133,7 @@ class FutureDD:
     def from_env(cls, env: gym.Env, **kwargs) -> FutureDD:
         """An agent for ``env``: its spaces, and the mask it applies (None for an env that masks
         nothing); a vector env's single spaces."""
-        observation_space, action_space, mask = env_spaces_and_mask(env)
+        observation_space, action_space, mask = env_spaces_and_mask(env, kwargs)
         return cls(observation_space, action_space, mask=mask, **kwargs)
 
     @classmethod

@@ -106,22 +106,27 @@ def load_state_strict(module: torch.nn.Module, tensors: dict[str, torch.Tensor],
 
 def env_mask(env):
     """The ``observation_mask`` an env exposes (every ``pomdp_envs`` env does, through its wrappers; a vector env,
-    SB3's or Gymnasium's, through its first sub-env), or None."""
-    try:
-        if hasattr(env, "get_wrapper_attr"):
-            return env.get_wrapper_attr("observation_mask")
-        if hasattr(env, "get_attr"):  # SB3's VecEnv and Gymnasium's vector envs
-            return env.get_attr("observation_mask")[0]
-    except AttributeError:
-        return None
+    SB3's or Gymnasium's, through its first sub-env), or None. A vector env is asked first whether it has one: a
+    ``get_attr`` that fails shuts down the workers of Gymnasium's async vector env."""
+    name = "observation_mask"
+    if hasattr(env, "get_wrapper_attr"):  # a gymnasium.Env
+        return env.get_wrapper_attr(name) if env.has_wrapper_attr(name) else None
+    if hasattr(env, "has_attr"):  # SB3's VecEnv
+        return env.get_attr(name)[0] if env.has_attr(name) else None
+    if hasattr(env, "call"):  # Gymnasium's vector envs
+        return env.get_attr(name)[0] if env.call("has_wrapper_attr", name)[0] else None
     return None
 
 
-def env_spaces_and_mask(env) -> tuple[gym.spaces.Space, gym.spaces.Space, Any]:
+def env_spaces_and_mask(env, kwargs: dict[str, Any]) -> tuple[gym.spaces.Space, gym.spaces.Space, Any]:
     """The observation and action spaces of one step of ``env`` (a vector env's single ones) and its mask: what
-    ``from_env`` builds a model from."""
+    ``from_env`` builds a model from, and so refuses among its other keyword arguments (``kwargs``)."""
     if not hasattr(env, "observation_space"):
         raise TypeError(f"expected a gymnasium env or a vector env; got {type(env).__name__}")
+    taken = [key for key in ("observation_space", "action_space", "mask") if key in kwargs]
+    if taken:
+        raise TypeError(f"from_env takes {', '.join(taken)} from the env; for others, build the model from its "
+                        f"spaces: Model(observation_space, action_space, mask=...)")
     return (getattr(env, "single_observation_space", env.observation_space),
             getattr(env, "single_action_space", env.action_space), env_mask(env))
 

@@ -103,9 +103,6 @@ class ObservationMask:
         if not isinstance(spec, str):
             raise ValueError(f"mask must be a string: one of {', '.join(MASK_FORMS)}; got {spec!r}")
         kind, sep, rest = spec.partition(":")
-        if seed != 0 and not (sep and kind == "random"):
-            raise ValueError(f"mask_seed={seed} picks the dims of 'random:<K>' only; {spec!r} drops fixed dims, "
-                             f"so leave mask_seed at 0")
         everything = set(range(layout.size))
         if spec in PRESETS:
             kept = set(_preset_indices(spec, layout))
@@ -128,6 +125,9 @@ class ObservationMask:
             raise ValueError(
                 f"unknown mask {spec!r}; valid forms are {', '.join(MASK_FORMS)}; {_ITEMS_HELP}"
             )
+        if seed != 0 and kind != "random":
+            raise ValueError(f"mask_seed={seed} picks the dims of 'random:<K>' only; {spec!r} does not use it, so "
+                             f"leave mask_seed at 0")
         return cls(spec=spec, kept=tuple(sorted(kept)), size=layout.size, key=layout.key, task=task)
 
     @property

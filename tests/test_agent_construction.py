@@ -135,3 +135,16 @@ def test_from_env_takes_the_spaces_and_the_mask_the_env_applies():
     assert vector.mask == get_mask(D2) and vector.observation_space == masked.observation_space
     with pytest.raises(TypeError, match="expected a gymnasium env or a vector env; got str"):
         FutureDD.from_env(D2, **TINY)
+    with pytest.raises(TypeError, match="from_env takes mask from the env"):
+        TD3BC.from_env(masked, mask=OTHER["mask"])
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_from_env_asks_a_vector_env_for_its_mask_and_leaves_it_working(mode):
+    """A get_attr that fails would shut an async vector env's workers down: the env is asked first."""
+    for env_id, expected in ((D2, get_mask(D2)), ("Hopper-v5", None)):
+        envs = gym.make_vec(env_id, num_envs=2, vectorization_mode=mode)
+        assert FutureDD.from_env(envs, **TINY).mask == expected
+        envs.reset(seed=0)
+        envs.step(envs.action_space.sample())  # still steps
+        envs.close()

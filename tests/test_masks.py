@@ -276,6 +276,8 @@ def test_random_mask_is_fixed_by_mask_seed_through_gym_make(make):
     for mask in ("D2", "drop:0", None):  # a seed that would pick nothing is refused rather than ignored
         with pytest.raises(ValueError, match=r"mask_seed=1 picks the dims of 'random:<K>' only"):
             make("pomdp_envs/Hopper-v0", mask=mask, mask_seed=1)
+    with pytest.raises(ValueError, match="unknown mask 'radnom:3'"):  # a typo is named as one, seed or not
+        make("pomdp_envs/Hopper-v0", mask="radnom:3", mask_seed=1)
 
 
 def test_mask_round_trips_through_json_dict():
