@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import warnings
+from collections import deque
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -74,6 +75,8 @@ class FutureDD:
 
     #: The variant every agent of the class is; None: any, ``variant`` (default "futuredd") says which.
     fixed_variant: str | None = None
+    #: The last steps whose losses ``recent_losses`` averages.
+    LOSS_WINDOW = 500
 
     def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box | None = None,
                  config: str | FutureDDConfig = "cpu", variant: str | None = None, seed: int = 0,
@@ -113,6 +116,7 @@ class FutureDD:
         self.sampler = self.config.sampler
         self.sampling_steps = self.config.sampling_steps_of(self.sampler)
         self._stateless_calls = 0  # predict calls in a row without a state: a loop that drops it plans blind
+        self._recent_logs: deque[dict[str, float]] = deque(maxlen=self.LOSS_WINDOW)
 
     @classmethod
     def _variant(cls, variant: str | None) -> str:
@@ -266,6 +270,7 @@ class FutureDD:
             self.optimizer.step()
             self.num_timesteps += 1
             self._update_ema()
+            self._recent_logs.append(logs)
             if self.num_timesteps % log_interval == 0:
                 for name, value in logs.items():
                     self.logger.record(f"train/{name}", value)
@@ -288,6 +293,17 @@ class FutureDD:
         callback.on_training_end()
         self.model.eval()
         return self
+
+    @property
+    def recent_losses(self) -> dict[str, float]:
+        """Each loss term (``kl_standard``, KL(q ‖ N(0, I)), shows a collapsed latent near 0) averaged over the
+        last ``LOSS_WINDOW`` steps this agent object trained, with ``steps``, how many; empty before any. A run's
+        JSON records it, so that every run says what its latent did without its agent."""
+        if not self._recent_logs:
+            return {}
+        names = self._recent_logs[-1].keys()
+        means = {name: float(np.mean([logs[name] for logs in self._recent_logs])) for name in names}
+        return {"steps": len(self._recent_logs), **means}
 
     def refit_prior(self, dataset, steps: int | None = None, mask=None, progress_bar: bool = False,
                     **prior_overrides) -> FutureDD:

@@ -394,6 +394,27 @@ def test_learn_warns_when_total_steps_asks_for_none(episodes):
     assert agent.num_timesteps == 3
 
 
+def test_recent_losses_average_the_last_window_of_steps_logs(episodes, monkeypatch):
+    class Capture(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.logs = []
+
+        def _on_step(self):
+            self.logs.append(dict(self.locals["logs"]))
+            return True
+
+    monkeypatch.setattr(FutureDD, "LOSS_WINDOW", 4)
+    agent, capture = tiny_agent(), Capture()
+    assert agent.recent_losses == {}
+    agent.learn(episodes, total_steps=7, callback=capture, progress_bar=False)
+    last = capture.logs[-4:]
+    assert agent.recent_losses["steps"] == 4 and {"kl_standard", "kl_prior", "diffusion", "total"} <= set(last[0])
+    for name in last[0]:
+        assert agent.recent_losses[name] == pytest.approx(np.mean([logs[name] for logs in last]))
+    assert "kl_standard" not in tiny_agent(variant="dd").learn(episodes, 2, progress_bar=False).recent_losses
+
+
 def test_an_sb3_callback_can_stop_training(episodes):
     class StopAt(BaseCallback):
         def _on_step(self):

@@ -325,6 +325,18 @@ def test_a_sweep_cut_mid_training_resumes_the_run_from_its_checkpoint(tiny_hoppe
     assert straight["wall_time_s"]["attempts"] == 1
 
 
+def test_a_diffusion_runs_json_records_its_last_losses_and_a_baselines_none(tiny_hopper, tmp_path):
+    _, _, root = tiny_hopper
+    for method in ("futuredd", "bc"):
+        spec = RunSpec(method, "Hopper", "medium", "D2", 0, steps=3, eval_episodes=1, max_episode_steps=3)
+        run_one(spec, tmp_path, root)
+        record = json.loads(spec.result_path(tmp_path).read_text())
+        if method == "futuredd":  # the KL that shows whether the latent collapsed, with no agent kept
+            assert record["train_losses"]["steps"] == 3 and record["train_losses"]["kl_standard"] >= 0
+        else:
+            assert "train_losses" not in record
+
+
 @pytest.mark.skipif(not shutil.which("git"), reason="needs git")
 def test_a_commit_is_dirty_for_changed_code_not_for_changed_results(tmp_path):
     def git(*args):
