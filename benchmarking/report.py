@@ -190,6 +190,32 @@ def markdown_table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def latent_table(records: list[dict]) -> str | None:
+    """Each latent method's KL(q || N(0, I)) at the end of training (``train_losses.kl_standard``), by the score
+    table's rows and columns: near 0, the latent collapsed. None where no run recorded one (runs before
+    2026-12-19, and DD and the baselines, which have no latent)."""
+    kls: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for record in records:
+        kl = (record.get("train_losses") or {}).get("kl_standard")
+        if kl is not None:
+            run = RunSpec(**record["spec"])
+            kls[(run.row, run.column)].append(kl)
+    if not kls:
+        return None
+    rows, methods, _ = score_cells(records)
+    methods = [m for m in methods if any(col == m for _, col in kls)]
+    rows = [row for row in rows if any(r == row for r, _ in kls)]
+    lines = ["| dataset | " + " | ".join(f"KL, {column_label(m)}" for m in methods) + " |",
+             "|---|" + "---|" * len(methods)]
+    for row in rows:
+        cells = [kls.get((row, m)) for m in methods]
+        lines.append(f"| {row} | " + " | ".join(
+            f"{np.mean(c):.3f} (n={len(c)})" if c else "–" for c in cells) + " |")
+    return ("\n".join(lines) + "\n\nKL(q ‖ N(0, I)) in nats, averaged over each run's last training steps "
+            "(`train_losses`), then over the seeds that recorded it (n): near 0, the latent collapsed and z is noise "
+            "the denoiser has to model.")
+
+
 def budgets(records: list[dict], methods: list[str]) -> str:
     """Each column's training steps as the table's note states them: gradient steps offline, env steps online."""
     steps: dict[str, set[int]] = defaultdict(set)
@@ -299,6 +325,9 @@ def render_results(out: str | Path) -> str:
                          "`dataset.collection_sha256` (written before it was), so whether F and D2 trained on the "
                          "same episodes is not known: " + ", ".join(f"{name} ({n} runs)"
                                                                     for name, n in unchecked.items()))
+    latents = latent_table(records)
+    if latents:
+        parts.append(latents)
     with atomic_path(out / "table.md") as tmp:
         tmp.write_text("\n\n".join(parts) + "\n")
     tasks = sorted({r["spec"]["task"] for r in records})

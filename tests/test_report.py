@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarking.report import markdown_table, pomdp_gap_table, welch_p
+from benchmarking.report import latent_table, markdown_table, pomdp_gap_table, welch_p
 from benchmarking.runs import ONLINE, RunSpec
 
 
@@ -93,3 +93,20 @@ def test_a_cell_of_two_budgets_or_a_non_finite_score_is_refused_and_constant_sam
     with pytest.raises(ValueError, match="has the score nan"):
         markdown_table([_record("dd", "medium", 0, float("nan")), _record("bc", "medium", 0, 1.0)])
     assert welch_p([1.0, 1.0], [1.0, 1.0]) is None  # scipy gives NaN: no variance to test against
+
+
+def test_the_latent_table_shows_each_latent_cells_mean_kl_where_runs_recorded_one():
+    def with_kl(record, kl):
+        return {**record, "train_losses": {"steps": 500, "kl_standard": kl}}
+
+    records = [with_kl(_record("futuredd", "medium", 0, 10.0), 0.03),
+               with_kl(_record("futuredd", "medium", 1, 9.0), 0.05),
+               _record("futuredd", "medium", 2, 8.0),  # before 2026-12-19: no train_losses, not counted
+               with_kl(_record("futuredd_wor", "medium-expert", 0, 5.0), 2.5), _record("dd", "medium", 0, 12.0),
+               {**_record("bc", "medium", 0, 11.0), "train_losses": {}}]
+    lines = latent_table(records).splitlines()
+    assert lines[0] == "| dataset | KL, FutureDD | KL, FutureDD w/oR |"  # no column for DD or BC: no latent
+    assert lines[2] == "| hopper-medium (D2) | 0.040 (n=2) | – |"
+    assert lines[3] == "| hopper-medium-expert (D2) | – | 2.500 (n=1) |"
+    assert "near 0, the latent collapsed" in lines[-1]
+    assert latent_table([_record("dd", "medium", 0, 12.0)]) is None
