@@ -23,6 +23,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from filelock import FileLock, Timeout
+
 from benchmarking.methods import DIFFUSION_METHODS, check_method
 from futuredd_agent.config import FutureDDConfig, make_config, parse_overrides
 from offline_data.safe_io import write_json
@@ -299,6 +301,15 @@ class _AttemptClock:
                 "total": earlier["train"] + earlier["other"] + train + evaluate, "attempts": earlier["attempts"] + 1}
 
 
+def run_lock(spec: RunSpec, results_dir: str | Path) -> FileLock:
+    """The lock a sweep holds while it runs ``spec`` (``<checkpoint>.lock``, beside the run's checkpoint), so that
+    two sweeps into one folder, with overlapping grids, never train one run twice. The OS drops it with its
+    process, so a killed sweep leaves no stale lock."""
+    path = spec.checkpoint_path(results_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return FileLock(path.with_name(path.name + ".lock"))
+
+
 def prune_checkpoint_dirs(results_dir: str | Path) -> None:
     """Remove the empty folders under ``<results>/.checkpoints`` (and it, if it ends empty) that finished runs
     leave; for the sweep to call once its runs are over, as a run's parent folder may be shared."""
@@ -308,6 +319,11 @@ def prune_checkpoint_dirs(results_dir: str | Path) -> None:
     for clock in root.rglob("*.time.json"):  # a run killed between its result and removing its clock left it
         if not clock.with_name(clock.name.removesuffix(".time.json")).exists():
             clock.unlink(missing_ok=True)
+    for path in root.rglob("*.lock"):  # the sweeps' run locks (``sweep.run_lock``): those no sweep holds now
+        lock = FileLock(path)
+        with contextlib.suppress(Timeout):
+            with lock.acquire(timeout=0):
+                path.unlink(missing_ok=True)
     for folder in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
         with contextlib.suppress(OSError):  # not empty: a cut-off run's checkpoint, kept to resume
             folder.rmdir()

@@ -22,11 +22,12 @@ from datetime import datetime, timedelta
 from multiprocessing.managers import SyncManager
 from pathlib import Path
 
+from filelock import Timeout
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from benchmarking.methods import check_method
 from benchmarking.report import load_results, render_results
-from benchmarking.runs import RunSpec, finished, git_commit, prune_checkpoint_dirs, run_one
+from benchmarking.runs import RunSpec, finished, git_commit, prune_checkpoint_dirs, run_lock, run_one
 
 BACKENDS = ("local", "ray")
 
@@ -37,16 +38,20 @@ class SweepOutcome:
     completed: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)  # run id -> traceback
     deferred: list[str] = field(default_factory=list)  # not started: expected to end past ``finish_by``
+    elsewhere: list[str] = field(default_factory=list)  # not started: another sweep holds its lock
 
     def summary(self) -> str:
         return (f"{len(self.completed)} runs done, {len(self.skipped)} skipped (already done), {len(self.failed)} "
-                f"failed, {len(self.deferred)} not started (would end after the finish time)")
+                f"failed, {len(self.deferred)} not started (would end after the finish time)"
+                + (f", {len(self.elsewhere)} left to the other sweep running them" if self.elsewhere else ""))
 
 
 #: What ``_run_safely`` returns in place of a traceback for a run it did not start: one that would end too late,
-#: and one whose result was written since the sweep began (an adoption, or another sweep into the same folder).
+#: one whose result was written since the sweep began (an adoption, or another sweep into the same folder), and
+#: one that another sweep into the same folder is running now (it holds the run's lock).
 DEFERRED = "deferred"
 DONE_MEANWHILE = "done meanwhile"
+RUNNING_ELSEWHERE = "running elsewhere"
 
 
 class _QueueReporter:
@@ -63,16 +68,24 @@ def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads
                 model_dir: str | None = None, finish_by: float | None = None):
     """``(run id, None)`` when the run finished, its traceback when it failed, DEFERRED when it was not started
     because it would end after ``finish_by`` (epoch seconds), judged when a worker reaches it, DONE_MEANWHILE when
-    its result appeared since the sweep began."""
-    if finished(spec, results_dir):
-        return spec.run_id, DONE_MEANWHILE
-    if finish_by is not None and time.time() + (expected_seconds(spec, load_results(results_dir)) or 0) > finish_by:
-        return spec.run_id, DEFERRED
+    its result appeared since the sweep began, RUNNING_ELSEWHERE when another sweep holds its lock."""
+    lock = run_lock(spec, results_dir)
     try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        return spec.run_id, RUNNING_ELSEWHERE
+    try:
+        if finished(spec, results_dir):  # checked under the lock: another sweep may have just finished it
+            return spec.run_id, DONE_MEANWHILE
+        if finish_by is not None and (time.time() + (expected_seconds(spec, load_results(results_dir)) or 0)
+                                      > finish_by):
+            return spec.run_id, DEFERRED
         run_one(spec, results_dir, datasets_root, _QueueReporter(q), torch_threads, commit, model_dir)
         return spec.run_id, None
     except Exception:  # noqa: BLE001 - a failed run must not end the sweep; it is reported
         return spec.run_id, traceback.format_exc()
+    finally:
+        lock.release()
 
 
 def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: str | Path | None = None, *,
@@ -314,6 +327,8 @@ class _Display:
             outcome.deferred.append(run_id)
         elif error == DONE_MEANWHILE:
             outcome.skipped.append(run_id)
+        elif error == RUNNING_ELSEWHERE:
+            outcome.elsewhere.append(run_id)
         else:
             outcome.failed[run_id] = error
             self.progress.console.print(f"[red]run {run_id} failed[/red]:\n{error}")
