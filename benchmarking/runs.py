@@ -23,7 +23,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from filelock import FileLock, Timeout
+from filelock import FileLock
 
 from benchmarking.methods import DIFFUSION_METHODS, check_method
 from futuredd_agent.config import FutureDDConfig, make_config, parse_overrides
@@ -36,6 +36,8 @@ Reporter = Callable[[str, str, int, int], None]
 REPO_ROOT = Path(__file__).resolve().parent.parent
 #: The "dataset kind" of online methods: they learn on the masked env and form a row of their own.
 ONLINE = "online"
+#: The hidden folder of a results directory that holds the sweeps' run locks (``run_lock``).
+LOCKS = ".locks"
 
 
 @dataclass(frozen=True)
@@ -302,12 +304,13 @@ class _AttemptClock:
 
 
 def run_lock(spec: RunSpec, results_dir: str | Path) -> FileLock:
-    """The lock a sweep holds while it runs ``spec`` (``<checkpoint>.lock``, beside the run's checkpoint), so that
-    two sweeps into one folder, with overlapping grids, never train one run twice. The OS drops it with its
-    process, so a killed sweep leaves no stale lock."""
-    path = spec.checkpoint_path(results_dir)
+    """The lock a sweep holds while it runs ``spec`` (``<results>/.locks/<run id>.lock``), so that two sweeps into
+    one folder, with overlapping grids, never train one run twice. The OS drops it with its process, so a killed
+    sweep leaves no stale lock. The files stay: deleting one that a sweep is about to lock would let a third lock
+    a new file of the same name."""
+    path = Path(results_dir) / LOCKS / f"{spec.run_id}.lock"
     path.parent.mkdir(parents=True, exist_ok=True)
-    return FileLock(path.with_name(path.name + ".lock"))
+    return FileLock(path)
 
 
 def prune_checkpoint_dirs(results_dir: str | Path) -> None:
@@ -319,11 +322,6 @@ def prune_checkpoint_dirs(results_dir: str | Path) -> None:
     for clock in root.rglob("*.time.json"):  # a run killed between its result and removing its clock left it
         if not clock.with_name(clock.name.removesuffix(".time.json")).exists():
             clock.unlink(missing_ok=True)
-    for path in root.rglob("*.lock"):  # the sweeps' run locks (``sweep.run_lock``): those no sweep holds now
-        lock = FileLock(path)
-        with contextlib.suppress(Timeout):
-            with lock.acquire(timeout=0):
-                path.unlink(missing_ok=True)
     for folder in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
         with contextlib.suppress(OSError):  # not empty: a cut-off run's checkpoint, kept to resume
             folder.rmdir()

@@ -69,11 +69,13 @@ def _run_safely(spec: RunSpec, results_dir: str, datasets_root, q, torch_threads
     """``(run id, None)`` when the run finished, its traceback when it failed, DEFERRED when it was not started
     because it would end after ``finish_by`` (epoch seconds), judged when a worker reaches it, DONE_MEANWHILE when
     its result appeared since the sweep began, RUNNING_ELSEWHERE when another sweep holds its lock."""
-    lock = run_lock(spec, results_dir)
     try:
+        lock = run_lock(spec, results_dir)
         lock.acquire(timeout=0)
     except Timeout:
         return spec.run_id, RUNNING_ELSEWHERE
+    except Exception:  # noqa: BLE001 - an unreadable lock folder fails this run, reported, not the sweep
+        return spec.run_id, traceback.format_exc()
     try:
         if finished(spec, results_dir):  # checked under the lock: another sweep may have just finished it
             return spec.run_id, DONE_MEANWHILE

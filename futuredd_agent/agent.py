@@ -270,7 +270,7 @@ class FutureDD:
             self.optimizer.step()
             self.num_timesteps += 1
             self._update_ema()
-            self._recent_logs.append(logs)
+            self._recent_logs.append(dict(logs))  # a copy: callbacks see ``logs`` among the locals
             if self.num_timesteps % log_interval == 0:
                 for name, value in logs.items():
                     self.logger.record(f"train/{name}", value)
@@ -297,8 +297,9 @@ class FutureDD:
     @property
     def recent_losses(self) -> dict[str, float]:
         """Each loss term (``kl_standard``, KL(q ‖ N(0, I)), shows a collapsed latent near 0) averaged over the
-        last ``LOSS_WINDOW`` steps this agent object trained, with ``steps``, how many; empty before any. A run's
-        JSON records it, so that every run says what its latent did without its agent."""
+        last ``LOSS_WINDOW`` training steps, with ``steps``, how many; a training checkpoint keeps them, so a
+        resumed run counts the steps before its cut too. Empty before any, and after ``load``. A run's JSON records
+        it, so that every run says what its latent did without its agent."""
         if not self._recent_logs:
             return {}
         names = self._recent_logs[-1].keys()
@@ -609,7 +610,7 @@ class FutureDD:
                 rngs["cuda_rng"] = torch.cuda.get_rng_state(self.device)
             write_tensors(tmp / TRAINER_WEIGHTS, {**optimizer_tensors, **rngs})
             trainer = {"optimizer": structure, "data_rng": self._data_rng.bit_generator.state,
-                       "dataset": self._dataset_fingerprint}
+                       "dataset": self._dataset_fingerprint, "recent_logs": list(self._recent_logs)}
             (tmp / TRAINER_JSON).write_text(json.dumps(trainer))
 
     def _load_training_state(self, directory: Path, total_steps: int) -> None:
@@ -623,6 +624,7 @@ class FutureDD:
             num_timesteps = int(meta["num_timesteps"])
             optimizer_state = unflatten_state(trainer["optimizer"], tensors)
             torch_rng, data_rng, dataset = tensors["torch_rng"], trainer["data_rng"], trainer.get("dataset")
+            recent_logs = [{str(k): float(v) for k, v in logs.items()} for logs in trainer.get("recent_logs", [])]
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"the training state in {directory} is corrupt: {err!r}") from err
         if config != self.config:
@@ -640,6 +642,7 @@ class FutureDD:
         if self.device.type == "cuda" and "cuda_rng" in tensors:
             torch.cuda.set_rng_state(tensors["cuda_rng"], self.device)
         self._data_rng.bit_generator.state = data_rng
+        self._recent_logs = deque(recent_logs, maxlen=self.LOSS_WINDOW)  # an older state has none: empty
 
 
 def episodes_fingerprint(episodes: Episodes) -> str:

@@ -415,6 +415,19 @@ def test_recent_losses_average_the_last_window_of_steps_logs(episodes, monkeypat
     assert "kl_standard" not in tiny_agent(variant="dd").learn(episodes, 2, progress_bar=False).recent_losses
 
 
+def test_recent_losses_resume_with_the_training_checkpoint(episodes, tmp_path, monkeypatch):
+    """A run cut off after training, or near its end, records the losses of the steps before its cut too."""
+    monkeypatch.setattr(FutureDD, "LOSS_WINDOW", 6)
+    straight = tiny_agent().learn(episodes, total_steps=10, progress_bar=False)
+    tiny_agent().learn(episodes, total_steps=5, checkpoint_dir=tmp_path / "ckpt", progress_bar=False)
+    resumed = tiny_agent().learn(episodes, total_steps=10, checkpoint_dir=tmp_path / "ckpt", resume=True,
+                                 progress_bar=False)
+    assert resumed.recent_losses == pytest.approx(straight.recent_losses) and resumed.recent_losses["steps"] == 6
+    done = tiny_agent().learn(episodes, total_steps=10, checkpoint_dir=tmp_path / "ckpt", resume=True,
+                              progress_bar=False)  # nothing left to train: the checkpoint's window alone
+    assert done.recent_losses == pytest.approx(straight.recent_losses)
+
+
 def test_an_sb3_callback_can_stop_training(episodes):
     class StopAt(BaseCallback):
         def _on_step(self):

@@ -325,7 +325,7 @@ def test_a_sweep_cut_mid_training_resumes_the_run_from_its_checkpoint(tiny_hoppe
     assert straight["wall_time_s"]["attempts"] == 1
 
 
-def test_a_run_another_sweep_holds_is_left_to_it_and_its_lock_pruned_once_free(tiny_hopper, tmp_path):
+def test_a_run_another_sweep_holds_is_left_to_it(tiny_hopper, tmp_path):
     _, _, root = tiny_hopper
     held, free = _specs()
     lock = run_lock(held, tmp_path)
@@ -333,9 +333,9 @@ def test_a_run_another_sweep_holds_is_left_to_it_and_its_lock_pruned_once_free(t
         outcome = sweep.run_sweep([held, free], tmp_path, root, workers=1, progress=False)
         assert outcome.elsewhere == [held.run_id] and outcome.completed == [free.run_id] and not outcome.failed
         assert not finished(held, tmp_path) and "1 left to the other sweep running them" in outcome.summary()
-        assert Path(lock.lock_file).exists()  # the sweep's prune leaves a lock that is held
     sweep.run_sweep([held], tmp_path, root, workers=1, progress=False)
-    assert finished(held, tmp_path) and not (tmp_path / ".checkpoints").exists()  # the free locks pruned too
+    assert finished(held, tmp_path) and Path(lock.lock_file).exists()  # lock files stay, and are no results
+    assert not (tmp_path / ".checkpoints").exists() and len(load_results(tmp_path)) == 2
 
 
 def test_a_diffusion_runs_json_records_its_last_losses_and_a_baselines_none(tiny_hopper, tmp_path):
