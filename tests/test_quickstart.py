@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarking.runs import RunSpec
+from benchmarking.runs import LOCKS, RunSpec
 from offline_data.checkpoints import dataset_version
 
 REPO = Path(__file__).resolve().parent.parent
@@ -44,8 +44,8 @@ def test_quickstart_smoke_runs_end_to_end(smoke_run):
     assert len(list((qs / "results").rglob("*.json"))) == 2
     for method in ("futuredd", "dd"):
         assert {p.name for p in (qs / "agents" / method).iterdir()} == {"agent.json", "weights.safetensors"}
-    hidden = sorted(str(p.relative_to(qs)) for p in qs.rglob(".*"))
-    assert hidden == [], f"the quickstart left {hidden} behind"  # no .checkpoints/ or .partial/
+    hidden = sorted(str(p.relative_to(qs)) for p in qs.rglob(".*") if LOCKS not in p.relative_to(qs).parts)
+    assert hidden == [], f"the quickstart left {hidden} behind"  # no .checkpoints/ or .partial/; locks stay
 
 
 def test_the_readme_user_loop_runs_on_the_saved_agent(smoke_run, monkeypatch):
