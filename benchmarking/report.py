@@ -202,9 +202,9 @@ def latent_table(records: list[dict]) -> str | None:
             kls[(run.row, run.column)].append(kl)
     if not kls:
         return None
-    rows, methods, _ = score_cells(records)
-    methods = [m for m in methods if any(col == m for _, col in kls)]
-    rows = [row for row in rows if any(r == row for r, _ in kls)]
+    rows, methods, _ = score_cells(records)  # the score table's order, kept to the cells with a KL
+    methods = [m for m in methods if m in {col for _, col in kls}]
+    rows = [row for row in rows if row in {r for r, _ in kls}]
     lines = ["| dataset | " + " | ".join(f"KL, {column_label(m)}" for m in methods) + " |",
              "|---|" + "---|" * len(methods)]
     for row in rows:
