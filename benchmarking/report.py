@@ -106,27 +106,64 @@ def score_cells(records: list[dict]) -> tuple[list[str], list[str], dict[tuple[s
     return sorted(row_keys, key=row_keys.get), methods, cells
 
 
-def _mixed(records: list[dict], field: str, group) -> dict[str, list[str]]:
-    """Groups (``group(spec)``) whose runs recorded more than one ``dataset.<field>``, each with its digests; runs
-    written before the field was recorded are left out."""
-    seen: dict[str, set[str]] = defaultdict(set)
+#: What ``_mixed`` gives: group -> digest -> (column, mask) -> the seeds of that column and mask trained on it;
+#: the digest ``NOT_RECORDED`` holds a mixed group's runs written before the field was recorded.
+MixedRuns = dict[str, dict[str, dict[tuple[str, str], list[int]]]]
+NOT_RECORDED = ""
+
+
+def _mixed(records: list[dict], field: str, group) -> MixedRuns:
+    """Groups (``group(spec)``) whose runs recorded more than one ``dataset.<field>``, with the seeds of each column
+    and mask that trained on each digest, so that a reader sees which runs a mean mixes."""
+    seen: MixedRuns = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     for record in records:
-        digest = (record.get("dataset") or {}).get(field)
-        if digest:
-            seen[group(RunSpec(**record["spec"]))].add(digest)
-    return {name: sorted(digests) for name, digests in sorted(seen.items()) if len(digests) > 1}
+        spec = RunSpec(**record["spec"])
+        digest = (record.get("dataset") or {}).get(field) or NOT_RECORDED
+        seen[group(spec)][digest][spec.column, spec.mask].append(spec.seed)
+    return {name: {digest: {who: sorted(seeds) for who, seeds in runs.items()}
+                   for digest, runs in sorted(digests.items(), key=lambda item: (not item[0], item[0]))}
+            for name, digests in sorted(seen.items()) if len(digests.keys() - {NOT_RECORDED}) > 1}
 
 
-def mixed_datasets(records: list[dict]) -> dict[str, list[str]]:
+def mixed_datasets(records: list[dict]) -> MixedRuns:
     """Rows whose runs recorded more than one dataset fingerprint (``dataset.sha256``): their cells do not compare
     runs on the same data."""
     return _mixed(records, "sha256", lambda spec: spec.row)
 
 
-def mixed_collections(records: list[dict]) -> dict[str, list[str]]:
+def mixed_collections(records: list[dict]) -> MixedRuns:
     """Datasets whose runs, under any mask, recorded more than one collection fingerprint
     (``dataset.collection_sha256``, which no mask changes): their POMDP gap compares runs on different episodes."""
     return _mixed(records, "collection_sha256", lambda spec: spec.dataset)
+
+
+def seed_ranges(seeds: list[int]) -> str:
+    """``[0, 1, 2, 4]`` as ``0–2, 4``."""
+    runs: list[list[int]] = []
+    for seed in sorted(seeds):
+        if runs and seed == runs[-1][-1] + 1:
+            runs[-1].append(seed)
+        else:
+            runs.append([seed])
+    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}{'–' if len(r) > 2 else ', '}{r[-1]}" for r in runs)
+
+
+def describe_mixed(mixed: MixedRuns) -> str:
+    """A markdown list, an item per group: each digest's first 12 hex digits with the methods and seeds that trained
+    on it (and their mask, where the group's runs have several)."""
+    order = list(METHODS)
+    parts = []
+    for name, digests in mixed.items():
+        several_masks = len({mask for runs in digests.values() for _, mask in runs}) > 1
+        clauses = []
+        for digest, runs in digests.items():
+            ranked = sorted(runs.items(), key=lambda item: (order.index(column_method(item[0][0])), item[0]))
+            listed = ", ".join(column_label(column) + (f" on {mask}" if several_masks else "")
+                               + f" seed{'s' if len(seeds) > 1 else ''} {seed_ranges(seeds)}"
+                               for (column, mask), seeds in ranked)
+            clauses.append(f"`{digest[:12]}` ({listed})" if digest else f"not recorded ({listed})")
+        parts.append(f"- {name}: " + "; ".join(clauses))
+    return "\n".join(parts)
 
 
 def unchecked_collections(records: list[dict], full: str = "F") -> dict[str, int]:
@@ -310,15 +347,15 @@ def render_results(out: str | Path) -> str:
     if mixed:  # said in the table, where a reader of the numbers sees it
         parts.append("**Warning: runs of these rows trained on different data** (their datasets' fingerprints "
                      "differ; collected again on other software, or on a CPU of another SIMD level, the runs' "
-                     "`machine.cpu_capability`?): " + "; ".join(
-                         f"{row}: {', '.join(d[:12] for d in digests)}" for row, digests in mixed.items()))
+                     "`machine.cpu_capability`?), each fingerprint with the runs that trained on it:\n\n"
+                     + describe_mixed(mixed))
     with contextlib.suppress(ValueError):  # no DD on F yet: no gap to show
         parts.append(pomdp_gap_table(records))
         collections = mixed_collections(records)
         if collections:
             parts.append("**Warning: runs of these datasets trained on different collections** (under F and D2 "
-                         "alike; `dataset.collection_sha256`): " + "; ".join(
-                             f"{name}: {', '.join(d[:12] for d in digests)}" for name, digests in collections.items()))
+                         "alike; `dataset.collection_sha256`), each with the runs that trained on it:\n\n"
+                         + describe_mixed(collections))
         unchecked = unchecked_collections(records)
         if unchecked:
             parts.append("Collections unchecked: these datasets' runs include some that recorded no "

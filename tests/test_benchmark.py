@@ -17,6 +17,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from benchmarking import sweep
 from benchmarking.report import (
+    NOT_RECORDED,
+    describe_mixed,
     load_results,
     markdown_table,
     mixed_collections,
@@ -217,8 +219,16 @@ def test_rows_whose_runs_trained_on_different_data_are_named():
         return {"spec": spec.__dict__, "scores": {"mean_normalized": 1.0}, "dataset": {"sha256": digest}}
 
     records = [record("dd", 0, "a" * 64), record("futuredd", 0, "a" * 64), record("dd", 1, "b" * 64),
-               record("dd", 0, "c" * 64, task="Walker2d"), {**record("dd", 1, None, task="Walker2d")}]
-    assert mixed_datasets(records) == {"hopper-medium (D2)": ["a" * 64, "b" * 64]}
+               record("dd", 2, "b" * 64), record("dd", 3, "b" * 64), record("dd", 5, "b" * 64),
+               record("bc", 0, None), record("dd", 0, "c" * 64, task="Walker2d"),
+               record("dd", 1, None, task="Walker2d")]
+    mixed = mixed_datasets(records)
+    # each fingerprint names the runs on it; a row of one fingerprint and runs that recorded none is not mixed
+    assert mixed == {"hopper-medium (D2)": {"a" * 64: {("futuredd", "D2"): [0], ("dd", "D2"): [0]},
+                                            "b" * 64: {("dd", "D2"): [1, 2, 3, 5]},
+                                            NOT_RECORDED: {("bc", "D2"): [0]}}}
+    assert describe_mixed(mixed) == ("- hopper-medium (D2): `aaaaaaaaaaaa` (FutureDD seed 0, DD seed 0); "
+                                     "`bbbbbbbbbbbb` (DD seeds 1–3, 5); not recorded (BC seed 0)")
 
 
 def test_a_collection_fingerprint_is_the_same_under_every_mask_and_names_datasets_of_two(tiny_hopper):
@@ -236,7 +246,10 @@ def test_a_collection_fingerprint_is_the_same_under_every_mask_and_names_dataset
 
     records = [record("F", "a" * 64), record("D2", "b" * 64), record("F", "c" * 64, "Walker2d"),
                record("D2", "c" * 64, "Walker2d"), record("D2", None, "HalfCheetah")]
-    assert mixed_collections(records) == {"hopper-medium": ["a" * 64, "b" * 64]}
+    assert mixed_collections(records) == {"hopper-medium": {"a" * 64: {("dd", "F"): [0]},
+                                                            "b" * 64: {("dd", "D2"): [0]}}}
+    assert describe_mixed(mixed_collections(records)) == (
+        "- hopper-medium: `aaaaaaaaaaaa` (DD on F seed 0); `bbbbbbbbbbbb` (DD on D2 seed 0)")
     # HalfCheetah has no F run (no gap to vouch for); a Walker2d run without the field leaves its gap unchecked
     assert unchecked_collections(records) == {}
     assert unchecked_collections([*records, record("D2", None, "Walker2d")]) == {"walker2d-medium": 1}

@@ -110,3 +110,19 @@ def test_the_latent_table_shows_each_latent_cells_mean_kl_where_runs_recorded_on
     assert lines[3] == "| hopper-medium-expert (D2) | – | 2.500 (n=1) |"
     assert "near 0, the latent collapsed" in lines[-1]
     assert latent_table([_record("dd", "medium", 0, 12.0)]) is None
+
+
+def test_table_md_lists_which_runs_trained_on_each_fingerprint_of_a_mixed_row(tmp_path):
+    import json
+
+    from benchmarking.report import render_results
+
+    for method, seed, digest in (("dd", 0, "a" * 64), ("dd", 1, "b" * 64), ("bc", 0, "b" * 64)):
+        record = {**_record(method, "medium", seed, 10.0 + seed), "dataset": {"sha256": digest}}
+        path = RunSpec(**record["spec"]).result_path(tmp_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record))
+    render_results(tmp_path)
+    table = (tmp_path / "table.md").read_text()
+    assert "**Warning: runs of these rows trained on different data**" in table
+    assert "- hopper-medium (D2): `aaaaaaaaaaaa` (DD seed 0); `bbbbbbbbbbbb` (DD seed 1, BC seed 0)\n" in table
