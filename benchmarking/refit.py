@@ -4,7 +4,8 @@ Nothing but the prior reads the prior's fields, so a refit needs no retraining: 
 inverse dynamics stay, and a new prior is fitted on the frozen encoder. The refit run's spec is the source's with
 the new prior fields and ``prior_refit_steps`` added to its config, so its run id says what it is and its preset
 and overrides give the refit agent's config field for field; it meets the same evaluation episodes (the seed's).
-Its JSON names the source run (``refit_from``); its ``train`` time is the source's plus the refit's.
+Its JSON names the source run (``refit_from``); its ``train`` time is the source's plus the refit's, its
+``train_losses`` the source's (whose ``kl_prior`` is the old prior's) and its ``refit_losses`` the new prior's.
 """
 
 from __future__ import annotations
@@ -83,6 +84,8 @@ def refit_run(record: dict[str, Any], results_dir: str | Path, steps: int, overr
     wall = {"train": source_train + refitted - start, "evaluate": end - refitted,
             "total": source_train + end - start, "refit": refitted - start, "attempts": 1}
     out = run_record(new, agent, data, result, wall, model_dir=save_to, torch_threads=torch_threads)
+    if record.get("train_losses"):  # the networks trained in the source run; a loaded agent has no losses
+        out = {**out, "train_losses": record["train_losses"]}
     out["refit_from"] = {"run_id": spec.run_id, "git_commit": record.get("git_commit"),
                          "mean_normalized": record["scores"]["mean_normalized"]}
     write_json(new.result_path(results_dir), out)

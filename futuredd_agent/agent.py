@@ -117,6 +117,9 @@ class FutureDD:
         self.sampling_steps = self.config.sampling_steps_of(self.sampler)
         self._stateless_calls = 0  # predict calls in a row without a state: a loop that drops it plans blind
         self._recent_logs: deque[dict[str, float]] = deque(maxlen=self.LOSS_WINDOW)
+        #: The last prior refit's KL(q || p), averaged over its last LOSS_WINDOW steps (``refit_prior``); empty
+        #: before one. ``recent_losses`` keeps training's, whose ``kl_prior`` is the replaced prior's.
+        self.refit_losses: dict[str, float] = {}
 
     @classmethod
     def _variant(cls, variant: str | None) -> str:
@@ -299,7 +302,8 @@ class FutureDD:
         """Each loss term (``kl_standard``, KL(q ‖ N(0, I)), shows a collapsed latent near 0) averaged over the
         last ``LOSS_WINDOW`` training steps, with ``steps``, how many; a training checkpoint keeps them, so a
         resumed run counts the steps before its cut too. Empty before any, and after ``load``. A run's JSON records
-        it, so that every run says what its latent did without its agent."""
+        it, so that every run says what its latent did without its agent. After ``refit_prior`` its ``kl_prior``
+        is the replaced prior's; ``refit_losses`` has the new one's."""
         if not self._recent_logs:
             return {}
         names = self._recent_logs[-1].keys()
@@ -343,6 +347,7 @@ class FutureDD:
             for network in (self.model, self.ema):
                 network.config = cfg
             self.ema.prior = prior  # trained in place of the EMA's: planning reads the fitted weights themselves
+            recent: deque[float] = deque(maxlen=self.LOSS_WINDOW)
             for _ in range(steps):
                 batch = sampler.sample(cfg.batch_size, rng, self.device)
                 with torch.no_grad():
@@ -351,9 +356,10 @@ class FutureDD:
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
+                recent.append(float(loss))
                 if progress is not None:
                     progress.update(1)
-                    progress.set_postfix(kl=f"{float(loss):.3f}", refresh=False)
+                    progress.set_postfix(kl=f"{recent[-1]:.3f}", refresh=False)
         except BaseException:  # an interrupted refit leaves the agent as it was
             for network in (self.model, self.ema):
                 network.config = before[0]
@@ -365,6 +371,7 @@ class FutureDD:
         prior.requires_grad_(False)
         self.model.prior = copy.deepcopy(prior).requires_grad_(True)
         self.config = cfg
+        self.refit_losses = {"steps": len(recent), "kl_prior": float(np.mean(recent))}
         self.optimizer = _adam(self.model.parameters(), cfg.learning_rate)
         self._ema_pairs = (list(self.ema.parameters()), list(self.model.parameters()))
         return self

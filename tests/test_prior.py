@@ -114,6 +114,7 @@ def test_refit_prior_fits_a_new_prior_on_the_frozen_encoder_and_touches_nothing_
     assert agent.ema.prior.embed[0].in_features == 4 * agent.observation_space.shape[0] + 1
     after = latent_diagnostics(agent, tiny_episodes(), n_windows=64)["kl_prior"]
     assert after < 0.8 * before, (before, after)
+    assert agent.refit_losses["steps"] == 200 and agent.refit_losses["kl_prior"] < before  # the new prior's KL
     for name, value in _weights(agent.ema, prior=False).items():
         assert torch.equal(value, others[name]), name
     for name, value in _weights(agent.model, prior=True).items():  # both networks plan and train with it
@@ -134,8 +135,9 @@ def test_prior_refit_steps_refits_when_learning_ends_as_refit_prior_does():
     for name, value in _weights(refit.ema, prior=False).items():  # the prior's config changes nothing else
         assert torch.equal(value, joint.ema.state_dict()[name]), name
     assert any(not torch.equal(v, joint.ema.state_dict()[n]) for n, v in _weights(refit.ema, prior=True).items())
+    assert not joint.refit_losses and refit.refit_losses["steps"] == 20
     joint.refit_prior(tiny_episodes(), prior_refit_steps=20)
-    assert joint.config == refit.config
+    assert joint.config == refit.config and joint.refit_losses == refit.refit_losses
     for name, value in _weights(refit.ema, prior=True).items():
         assert torch.equal(value, joint.ema.state_dict()[name]), name
 

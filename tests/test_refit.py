@@ -31,6 +31,9 @@ def test_a_refit_run_keeps_the_sources_networks_and_meets_its_episodes(source, t
                                  "mean_normalized": record["scores"]["mean_normalized"]}
     assert out["scores"]["seed"] == record["scores"]["seed"] == SOURCE.episode_seed
     assert out["dataset"] == record["dataset"]
+    # the networks' training losses are the source's; the refit's KL(q || p) is recorded apart
+    assert out["train_losses"] == record["train_losses"] and "kl_prior" in record["train_losses"]
+    assert out["refit_losses"]["steps"] == 20 and out["refit_losses"]["kl_prior"] >= 0
     assert out["wall_time_s"]["train"] == pytest.approx(record["wall_time_s"]["train"] + out["wall_time_s"]["refit"])
     refit, original = FutureDD.load(tmp_path / "agents" / spec.run_id), FutureDD.load(record["model_dir"])
     for name, value in original.ema.state_dict().items():
