@@ -356,7 +356,7 @@ class FutureDD:
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
-                recent.append(float(loss))
+                recent.append(loss.item())
                 if progress is not None:
                     progress.update(1)
                     progress.set_postfix(kl=f"{recent[-1]:.3f}", refresh=False)
