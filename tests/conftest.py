@@ -25,6 +25,10 @@ except ImportError:
 
 ALL_IDS = [row[0] for row in pomdp_envs.registered_ids()]
 BASE_TASKS = list(pomdp_envs.BASE_TASKS)
+_HOPPER_D2 = pomdp_envs.get_mask("pomdp_envs/Hopper-D2-v0")
+#: Hopper's widths, read from the package's own layout and D2 mask so that no test restates them.
+HOPPER_FULL_DIM = _HOPPER_D2.size
+HOPPER_D2_DIM = len(_HOPPER_D2.kept)
 
 
 def rollout(env: gym.Env, seed: int, n_steps: int, action_seed: int = 0) -> list:

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 from agent_job import TINY, tiny_agent, tiny_episodes
+from conftest import HOPPER_D2_DIM, HOPPER_FULL_DIM
 from safetensors.torch import load_file
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -189,7 +190,7 @@ def test_save_load_round_trip_gives_identical_actions(trained, tmp_path, inferen
 
 
 def test_set_random_seed_survives_save_and_load(trained, tmp_path):
-    obs = np.linspace(-0.5, 0.5, 9)
+    obs = np.linspace(-0.5, 0.5, HOPPER_D2_DIM)
     trained.set_random_seed(123)
     reseeded, _ = trained.predict(obs, episode_start=[True], deterministic=False)
     trained.save(tmp_path / "a")
@@ -322,14 +323,14 @@ def test_save_refuses_to_delete_files_it_did_not_write(trained, tmp_path):
 @pytest.mark.parametrize(
     "observation, message",
     [
-        (np.zeros(11), r"shape \(9,\) or \(n_envs, 9\)"),
-        (np.zeros((2, 3, 9)), r"shape \(9,\) or \(n_envs, 9\)"),
-        (np.array(["a"] * 9), "float observation"),
-        (np.full(9, np.nan), "NaN or inf"),
-        (np.array([np.inf] + [0.0] * 8), "NaN or inf"),
-        (np.zeros((0, 9)), "n_envs >= 1"),
-        ({"observation": np.zeros(9), "desired_goal": np.zeros(2)}, r"flat observations of 9 dims; got a dict with "
-                                                                      r"keys \['desired_goal', 'observation'\]"),
+        (np.zeros(HOPPER_FULL_DIM), rf"shape \({HOPPER_D2_DIM},\) or \(n_envs, {HOPPER_D2_DIM}\)"),
+        (np.zeros((2, 3, HOPPER_D2_DIM)), rf"shape \({HOPPER_D2_DIM},\) or \(n_envs, {HOPPER_D2_DIM}\)"),
+        (np.array(["a"] * HOPPER_D2_DIM), "float observation"),
+        (np.full(HOPPER_D2_DIM, np.nan), "NaN or inf"),
+        (np.array([np.inf] + [0.0] * (HOPPER_D2_DIM - 1)), "NaN or inf"),
+        (np.zeros((0, HOPPER_D2_DIM)), "n_envs >= 1"),
+        ({"observation": np.zeros(HOPPER_D2_DIM), "desired_goal": np.zeros(2)},
+         rf"flat observations of {HOPPER_D2_DIM} dims; got a dict with keys \['desired_goal', 'observation'\]"),
     ],
 )
 def test_predict_rejects_bad_observations(trained, observation, message):
@@ -342,13 +343,13 @@ def test_predict_rejects_a_non_finite_target_or_a_negative_guidance_weight(train
                                ({"guidance_weight": -1.0}, "guidance_weight must be finite and >= 0; got -1.0"),
                                ({"guidance_weight": np.inf}, "guidance_weight must be finite and >= 0; got inf")):
         with pytest.raises(ValueError, match=re.escape(message)):
-            trained.predict(np.zeros(9), episode_start=[True], **overrides)
+            trained.predict(np.zeros(HOPPER_D2_DIM), episode_start=[True], **overrides)
 
 
 def test_predict_rejects_a_state_of_another_batch(trained):
-    _, state = trained.predict(np.zeros((2, 9)))
+    _, state = trained.predict(np.zeros((2, HOPPER_D2_DIM)))
     with pytest.raises(ValueError, match=r"state.history must have shape \(3, "):
-        trained.predict(np.zeros((3, 9)), state=state)
+        trained.predict(np.zeros((3, HOPPER_D2_DIM)), state=state)
 
 
 def test_losses_go_to_the_sb3_logger(episodes, tmp_path):
@@ -635,7 +636,7 @@ def test_a_warm_start_shifts_the_last_plan_only_once_the_window_has_moved_on(epi
         return plan(*args, shift=shift)
 
     agent.ema.plan = recording
-    state, obs = None, np.linspace(-0.2, 0.2, 9)
+    state, obs = None, np.linspace(-0.2, 0.2, HOPPER_D2_DIM)
     for step in range(4):  # the first plans in full (warm_first); the next three warm-start
         _, state = agent.predict(obs + 0.01 * step, state=state, episode_start=[step == 0], sampler="warm",
                                  sampling_steps=2)

@@ -6,6 +6,7 @@ import minari
 import pytest
 import torch
 from agent_job import TINY, tiny_episodes
+from conftest import HOPPER_D2_DIM, HOPPER_FULL_DIM
 
 import pomdp_envs  # noqa: F401  (registers the ids)
 from baselines import TD3BC, OfflineSAC
@@ -41,7 +42,8 @@ def test_a_mask_given_as_an_id_is_resolved_and_one_of_another_size_refused():
     env = gym.make(D2)
     agent = FutureDD(env.observation_space, env.action_space, mask=D2, **TINY)
     assert agent.mask == get_mask(D2)
-    with pytest.raises(ValueError, match="mask keeps 11 dims but observation_space has 9"):
+    sizes = f"mask keeps {HOPPER_FULL_DIM} dims but observation_space has {HOPPER_D2_DIM}"
+    with pytest.raises(ValueError, match=sizes):
         FutureDD(env.observation_space, env.action_space, mask="pomdp_envs/Hopper-F-v0", **TINY)
     with pytest.raises(ValueError, match="mask must be an ObservationMask, a pomdp_envs env id or None; got int"):
         as_mask(2)

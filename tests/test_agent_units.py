@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import HOPPER_FULL_DIM
 from scripts_module import load_script
 from torch.distributions import Normal, kl_divergence
 
@@ -315,7 +316,7 @@ def test_one_paper_training_step(hopper_random_episodes):
                         [bool(e["terminations"][-1]) for e in hopper_random_episodes])
     sampler = WindowSampler(episodes, config, Normalizer.fit(np.concatenate(episodes.observations)),
                             _identity_normalizer(3))
-    model = FutureDDModel(11, 3, config)
+    model = FutureDDModel(HOPPER_FULL_DIM, 3, config)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     before = [p.detach().clone() for p in model.unet.parameters()]
     loss, logs = model.loss(sampler.sample(config.batch_size, np.random.default_rng(0)))

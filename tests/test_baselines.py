@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import HOPPER_D2_DIM
 from stable_baselines3.common.callbacks import BaseCallback
 
 from baselines import TD3BC, OfflineSAC, OnlineSAC
@@ -183,14 +184,14 @@ def test_online_sac_trains_on_the_masked_env_and_round_trips(frame_stack, tmp_pa
     model = OnlineSAC(env_id, frame_stack=frame_stack, seed=0, learning_starts=20, batch_size=32)
     model.learn(40, progress_bar=False)
     assert model.num_timesteps == 40
-    assert model.observation_space.shape == (9 * frame_stack,)
+    assert model.observation_space.shape == (HOPPER_D2_DIM * frame_stack,)
     result = evaluate(model, env_id, n_episodes=2, seed=3, max_episode_steps=20)
     assert len(result.returns) == 2
     model.save(tmp_path / "sac")
     loaded = OnlineSAC.load(tmp_path / "sac", env=gym.make(env_id))
     with pytest.raises(ValueError, match="does not match"):
         OnlineSAC.load(tmp_path / "sac", env=gym.make("Hopper-v5"))
-    obs = np.random.default_rng(0).normal(size=(3, 9))
+    obs = np.random.default_rng(0).normal(size=(3, HOPPER_D2_DIM))
     np.testing.assert_array_equal(_actions(model, obs), _actions(loaded, obs))
 
 

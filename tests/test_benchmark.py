@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import HOPPER_FULL_DIM
 from scripts_module import load_script
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -414,7 +415,7 @@ def test_a_run_can_carry_futuredd_config_overrides():
 
 
 def test_an_offline_run_can_take_a_mask_that_is_no_preset(tiny_hopper, tmp_path):
-    """drop:0,1 of Hopper (9 of 11 dims): the dataset and the evaluation env get the same mask, and the run id
+    """drop:0,1 of Hopper (its first two dims): the dataset and the evaluation env get the same mask, and the run id
     names it without ':' or ','."""
     from benchmarking.saved import load_model, trained_env
 
@@ -422,15 +423,16 @@ def test_an_offline_run_can_take_a_mask_that_is_no_preset(tiny_hopper, tmp_path)
     spec = RunSpec("dd", "Hopper", "medium", "drop:0,1", 0, steps=2, eval_episodes=1, max_episode_steps=5)
     assert spec.run_id == "hopper-medium-drop0_1/dd/seed0" and spec.row == "hopper-medium (drop:0,1)"
     assert spec.env_id == "pomdp_envs/Hopper-v0" and spec.env_kwargs == {"mask": "drop:0,1"}
-    assert spec.observation_mask().kept == tuple(range(2, 11))
+    kept = tuple(range(2, HOPPER_FULL_DIM))
+    assert spec.observation_mask().kept == kept
     record = run_one(spec, tmp_path, root, model_dir=tmp_path / "agent")
     assert record["spec"]["mask"] == "drop:0,1" and len(record["scores"]["returns"]) == 1
     assert finished(spec, tmp_path)
-    assert trained_env(tmp_path / "agent") == ("pomdp_envs/Hopper-v0", {"mask": "keep:2,3,4,5,6,7,8,9,10"})
-    assert load_model(tmp_path / "agent").observation_space.shape == (9,)
+    assert trained_env(tmp_path / "agent") == ("pomdp_envs/Hopper-v0", {"mask": "keep:" + ",".join(map(str, kept))})
+    assert load_model(tmp_path / "agent").observation_space.shape == (len(kept),)
     assert RunSpec("dd", "Hopper", "medium", "D2", 0, 2).env_kwargs == {}  # a preset's id names its mask
-    with pytest.raises(ValueError, match="out of range: valid indices are 0..10"):
-        RunSpec("dd", "Hopper", "medium", "drop:11", 0, 2)
+    with pytest.raises(ValueError, match=f"out of range: valid indices are 0..{HOPPER_FULL_DIM - 1}"):
+        RunSpec("dd", "Hopper", "medium", f"drop:{HOPPER_FULL_DIM}", 0, 2)
     with pytest.raises(ValueError, match="learns online on a preset's id"):
         RunSpec("sac_online", "Hopper", ONLINE, "drop:0", 0, 2)
 

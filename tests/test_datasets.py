@@ -12,6 +12,7 @@ import gymnasium as gym
 import minari
 import numpy as np
 import pytest
+from conftest import HOPPER_FULL_DIM
 from minari.data_collector import EpisodeBuffer
 
 import pomdp_envs
@@ -115,7 +116,7 @@ def test_collected_dataset_loads_with_minari(medium):
     assert dataset.spec.env_spec.id == ENV_ID
     assert dataset.recover_environment().spec.id == ENV_ID
     for ep, stored in zip(episodes, dataset.iterate_episodes(), strict=True):
-        assert stored.observations.shape == (len(stored.rewards) + 1, 11)
+        assert stored.observations.shape == (len(stored.rewards) + 1, HOPPER_FULL_DIM)
         np.testing.assert_array_equal(stored.observations, ep.observations)
         np.testing.assert_array_equal(stored.actions, ep.actions)
 
@@ -173,7 +174,7 @@ def test_masked_loading_equals_masked_env(medium):
     _, dataset = medium
     mask = pomdp_envs.get_mask(MASKED_ID)
     data = load_masked(dataset_id(TASK, "medium"), MASKED_ID)
-    assert data.observations.shape == (dataset.total_steps, len(mask.kept)) and len(mask.kept) < 11
+    assert data.observations.shape == (dataset.total_steps, len(mask.kept)) and len(mask.kept) < HOPPER_FULL_DIM
     assert data.episode_starts[0] == 0 and data.episode_ends[-1] == data.num_steps
     np.testing.assert_array_equal(data.episode_starts[1:], data.episode_ends[:-1])
     for i, (seed, ep) in enumerate(zip(stored_seeds(dataset), dataset.iterate_episodes(), strict=True)):
@@ -198,7 +199,7 @@ def test_timeouts_are_truncations_and_budget_holds():
     timed_out = [ep for ep in episodes if ep.truncations[-1]]
     assert len(timed_out) >= 3 and all(ep.steps == 6 and not ep.terminations.any() for ep in timed_out)
     for ep in episodes:
-        assert ep.observations.shape == (ep.steps + 1, 11) and ep.steps <= 6
+        assert ep.observations.shape == (ep.steps + 1, HOPPER_FULL_DIM) and ep.steps <= 6
         assert ep.terminations[-1] or ep.truncations[-1]
         assert not ep.terminations[:-1].any() and not ep.truncations[:-1].any()
 
@@ -339,7 +340,7 @@ def test_minari_built_dataset_loads_through_load_masked(root):
     with pytest.raises(ValueError, match="no reference scores"):
         data.normalized_scores([1.0])
     full = load_masked(minari.load_dataset(name))
-    assert full.observations.shape[1] == 11 and full.mask is None
+    assert full.observations.shape[1] == HOPPER_FULL_DIM and full.mask is None
 
 
 def test_load_masked_rejects_bad_input(root):
@@ -347,7 +348,7 @@ def test_load_masked_rejects_bad_input(root):
     with pytest.raises(ValueError, match=r"'test/hopper/nan-v0' episode 1 has NaN.*rewards"):
         load_masked("test/hopper/nan-v0")
     walker_mask = pomdp_envs.get_mask(pomdp_envs.env_id("Walker2d", "D2"))
-    with pytest.raises(ValueError, match=r"17-dim.*'test/hopper/nan-v0' has 11-dim"):
+    with pytest.raises(ValueError, match=rf"{walker_mask.size}-dim.*'test/hopper/nan-v0' has {HOPPER_FULL_DIM}-dim"):
         load_masked("test/hopper/nan-v0", walker_mask)
     with pytest.raises(ValueError, match="ObservationMask"):
         load_masked("test/hopper/nan-v0", 3)

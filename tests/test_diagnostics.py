@@ -4,6 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import HOPPER_FULL_DIM
 
 from futuredd_agent import FutureDD
 from futuredd_agent.data import WindowSampler
@@ -111,7 +112,7 @@ def test_diagnose_script_trains_saves_and_reloads(tiny_hopper, tmp_path):
               "--root", str(root), "--windows", "16", "--train-steps", "2", "--set", "latent_dim=0", "batch_size=4"]
     main([*masked, "--out", str(tmp_path / "drop.json")])
     drop = json.loads((tmp_path / "drop.json").read_text())
-    assert drop["mask"] == "drop:0,1" and len(drop["planning"]["obs_eps_mse_per_dim"]["19"]) == 9
+    assert drop["mask"] == "drop:0,1" and len(drop["planning"]["obs_eps_mse_per_dim"]["19"]) == HOPPER_FULL_DIM - 2
 
 
 def test_the_encoder_z_plan_bypasses_the_prior_and_dd_has_none(hopper_random_episodes):

@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import HOPPER_D2_DIM
 
 from benchmarking import evaluate
 from offline_data.references import D4RL_REF_SCORES
@@ -60,7 +61,7 @@ def test_predict_gets_batched_envs_state_and_episode_starts():
     policy = ConstantPolicy(np.zeros(3))
     evaluate(policy, ENV_ID, n_episodes=3, seed=0, n_envs=3, max_episode_steps=4)
     shapes, starts, states = zip(*policy.calls, strict=True)
-    assert set(shapes) == {(3, 9)}  # all envs in one call, masked observations
+    assert set(shapes) == {(3, HOPPER_D2_DIM)}  # all envs in one call, masked observations
     assert starts[0].all() and not starts[1].any()
     assert states[0] is None and states[1] == 1  # the state predict returned comes back
 

@@ -5,6 +5,7 @@ import re
 
 import gymnasium as gym
 import pytest
+from conftest import HOPPER_D2_DIM
 
 from baselines import TD3BC, OnlineSAC
 from futuredd_agent import FutureDD
@@ -13,7 +14,7 @@ from offline_data.minari_write import minari_root
 from pomdp_envs import get_mask
 
 D2 = "pomdp_envs/Hopper-D2-v0"
-#: Hopper without its first two dims: 9 dims like D2, other dims.
+#: Hopper without its first two dims: as many dims as D2, other dims.
 OTHER = {"id": "pomdp_envs/Hopper-v0", "mask": "drop:0,1"}
 #: Hopper's D2, written as the dims it drops: another spec of the same mask.
 D2_AS_DROP = "drop:" + ",".join(map(str, get_mask(D2).dropped))
@@ -57,7 +58,7 @@ def saved_futuredd(spaces, tmp_path_factory):
 
 def test_futuredd_load_refuses_an_env_of_the_same_size_masked_otherwise(saved_futuredd):
     env = _env(OTHER)
-    assert env.observation_space.shape == (9,)
+    assert env.observation_space.shape == (HOPPER_D2_DIM,)
     with pytest.raises(ValueError, match=re.escape(f"the env is masked {_mask(OTHER).describe()}") + ", but .* "
                        + re.escape(f"masked {get_mask(D2).describe()}")):
         FutureDD.load(saved_futuredd, env=env)

@@ -6,7 +6,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-from conftest import BASE_TASKS, rollout, stack
+from conftest import BASE_TASKS, HOPPER_FULL_DIM, rollout, stack
 
 import pomdp_envs
 from pomdp_envs import PRESETS, ObservationMask
@@ -288,7 +288,7 @@ def test_mask_round_trips_through_json_dict():
 
 def test_apply_rejects_states_of_the_wrong_size():
     mask = pomdp_envs.get_mask("pomdp_envs/Hopper-D2-v0")
-    with pytest.raises(ValueError, match="11 dims"):
+    with pytest.raises(ValueError, match=f"{mask.size} dims"):
         mask.apply(np.zeros((4, 17)))
     with pytest.raises(ValueError, match="dict observation with key 'observation'"):
         pomdp_envs.get_mask("pomdp_envs/PointMaze_UMaze-D2-v0").apply(np.zeros(4))
@@ -298,10 +298,10 @@ def test_apply_rejects_states_of_the_wrong_size():
     "kwargs, message",
     [
         ({"mask": "D3"}, r"unknown mask 'D3'.*F, P, V, D2"),
-        ({"mask": "keep:0,11"}, r"out of range: valid indices are 0\.\.10"),
+        ({"mask": f"keep:0,{HOPPER_FULL_DIM}"}, rf"out of range: valid indices are 0\.\.{HOPPER_FULL_DIM - 1}"),
         ({"mask": "keep:height"}, r"groups are \['qpos', 'qvel'\]"),
-        ({"mask": "drop:0-10"}, r"keeps no dims"),
-        ({"mask": "random:11"}, r"0 <= K < 11"),
+        ({"mask": f"drop:0-{HOPPER_FULL_DIM - 1}"}, r"keeps no dims"),
+        ({"mask": f"random:{HOPPER_FULL_DIM}"}, rf"0 <= K < {HOPPER_FULL_DIM}"),
         ({"flicker_prob": 1.5}, r"flicker_prob must be a probability in \[0, 1\]"),
         ({"dropout_prob": -0.1}, r"dropout_prob must be a probability in \[0, 1\]"),
         ({"dropout_prob": float("nan")}, r"dropout_prob must be a probability"),
@@ -334,4 +334,4 @@ def test_the_demo_applies_a_mask_override_to_the_tasks_configurable_id(capsys):
     demo.main(["--mask", "P", "--steps", "1"])
     p = ObservationMask.resolve("P", pomdp_envs.make_base_env("Hopper")[1])
     out = capsys.readouterr().out
-    assert out.startswith(f"pomdp_envs/Hopper-v0: base task Hopper, mask 'P', the agent sees {len(p.kept)} of 11")
+    assert out.startswith(f"pomdp_envs/Hopper-v0: base task Hopper, mask 'P', the agent sees {len(p.kept)} of {p.size}")

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import HOPPER_FULL_DIM
 
 from benchmarking.runs import LOCKS, RunSpec
 from offline_data.checkpoints import dataset_version
@@ -59,7 +60,7 @@ def test_the_readme_user_loop_runs_on_the_saved_agent(smoke_run, monkeypatch):
 def test_the_readme_pomdp_envs_snippet_runs():
     namespace = {}
     exec(readme_block("mask.apply(full_states)"), namespace)  # noqa: S102 - our README
-    assert namespace["masked"].shape == (4, 9)
+    assert namespace["masked"].shape == (4, HOPPER_FULL_DIM - 2)  # drop:5,6
 
 
 def test_the_readme_snippets_load_the_datasets_that_collection_writes_today():
