@@ -292,11 +292,8 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
         gap = float(np.mean(full_scores) - np.mean(partial_scores))
         p = welch_p(full_scores, partial_scores)
         measured = gap >= MIN_GAP and p is not None and p < SIGNIFICANCE
-        shares = []
-        for m in others:
-            scores = cells.get((rows[partial], m))
-            shares.append(f"{100 * (np.mean(scores) - np.mean(partial_scores)) / gap:.0f}%" if scores and measured
-                          else "–")
+        shares = [share_cell(cells.get((rows[partial], m)), partial_scores, gap) if measured else "–"
+                  for m in others]
         lines.append(f"| {dataset} | {format_cell(full_scores)} | {format_cell(partial_scores)} | {gap:.1f} | "
                      f"{format_p(p)} | " + " | ".join(shares) + " |")
     if len(lines) == 2:
@@ -306,8 +303,21 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
               f"negative where the method scores below it. p: one-sided Welch t-test, H1: {METHODS[reference].label} "
               f"scores higher on {full} (– with fewer than 2 seeds on a side). Shares are shown only where the gap "
               f"is measured: at least {MIN_GAP:g} point and p < {SIGNIFICANCE}; elsewhere (–) there is no gap "
-              "to close that its seeds can tell from noise."]
+              "to close that its seeds can tell from noise. The p after a share: one-sided Welch t-test that the "
+              f"method scores above {METHODS[reference].label} under {partial} (below, for a negative share); "
+              "a share whose p is not below "
+              f"{SIGNIFICANCE} is a difference its seeds cannot tell from noise."]
     return "\n".join(lines)
+
+
+def share_cell(scores: list[float] | None, reference_scores: list[float], gap: float) -> str:
+    """``(method - reference) / gap`` in percent, with the p that the method differs from the reference that way
+    (a share is only as sure as that difference); ``–`` without scores."""
+    if not scores:
+        return "–"
+    share = 100 * (np.mean(scores) - np.mean(reference_scores)) / gap
+    p = welch_p(scores, reference_scores, "greater" if share >= 0 else "less")
+    return f"{share:.0f}%" if p is None else f"{share:.0f}% (p {format_p(p)})"
 
 
 def bar_chart(records: list[dict], path: str | Path, title: str = "") -> Path:

@@ -68,7 +68,12 @@ def test_the_pomdp_gap_and_the_share_each_method_closes():
     assert lines[0] == ("| dataset | DD on F | DD on D2 | gap | p (gap > 0) | share closed: FutureDD | "
                         "share closed: BC |")
     assert welch_p([55.0, 65.0], [15.0, 25.0]) == pytest.approx(0.0149, abs=1e-4)
-    assert lines[2] == "| hopper-medium | 60.0 ± 7.1 | 20.0 ± 7.1 | 40.0 | 0.015 | 38% | -38% |"
+    # each share says how sure it is: p that FutureDD is above DD under D2, and that BC is below it
+    above, below = welch_p([30.0, 40.0], [15.0, 25.0]), welch_p([0.0, 10.0], [15.0, 25.0], "less")
+    assert above == below == pytest.approx(0.084, abs=1e-3)
+    assert lines[2] == "| hopper-medium | 60.0 ± 7.1 | 20.0 ± 7.1 | 40.0 | 0.015 | 38% (p 0.084) | -38% (p 0.084) |"
+    one_seed = [r for r in records if r["spec"]["method"] != "futuredd" or r["spec"]["seed"] == 0]
+    assert pomdp_gap_table(one_seed).splitlines()[2].endswith("| 0.015 | 25% | -38% (p 0.084) |")  # no test on 1 seed
     assert len([line for line in lines if line.startswith("| hopper")]) == 1
     # DD on D2 at DD on F's level: no gap, so no shares (a share of -0.5 points would read -2000%)
     level = [r for r in records if r["spec"]["mask"] == "F"] + [
