@@ -304,9 +304,9 @@ def pomdp_gap_table(records: list[dict], partial: str = "D2", full: str = "F", r
               f"scores higher on {full} (– with fewer than 2 seeds on a side). Shares are shown only where the gap "
               f"is measured: at least {MIN_GAP:g} point and p < {SIGNIFICANCE}; elsewhere (–) there is no gap "
               "to close that its seeds can tell from noise. The p after a share: one-sided Welch t-test that the "
-              f"method scores above {METHODS[reference].label} under {partial} (below, for a negative share); "
-              "a share whose p is not below "
-              f"{SIGNIFICANCE} is a difference its seeds cannot tell from noise."]
+              f"method scores above {METHODS[reference].label} under {partial} (below, for a negative share; none "
+              f"with fewer than 2 seeds on a side); a share whose p is not below {SIGNIFICANCE} is a difference its "
+              "seeds cannot tell from noise."]
     return "\n".join(lines)
 
 
