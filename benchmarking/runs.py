@@ -367,7 +367,16 @@ def machine(torch_threads: int) -> dict[str, Any]:
 
     return {"host": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
             "cpu_count": os.cpu_count(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "torch_threads": torch_threads, "packages": package_versions()}
+            "torch_threads": torch_threads, "boot_id": boot_id(), "packages": package_versions()}
+
+
+def boot_id() -> str | None:
+    """This boot's id (Linux), so that a sweep prices runs by this machine's own: the host name is the same on
+    every session's machine here. None where the kernel does not give one."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip() or None
+    except OSError:
+        return None
 
 
 def package_versions() -> dict[str, str | None]:

@@ -27,7 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from benchmarking.methods import check_method
 from benchmarking.report import load_results, render_results
-from benchmarking.runs import RunSpec, finished, git_commit, prune_checkpoint_dirs, run_lock, run_one
+from benchmarking.runs import RunSpec, boot_id, finished, git_commit, prune_checkpoint_dirs, run_lock, run_one
 
 BACKENDS = ("local", "ray")
 
@@ -184,24 +184,28 @@ def _sweep_and_report(specs: Sequence[RunSpec], results_dir: str | Path, dataset
     return 1 if outcome.failed else 0
 
 
-#: ``expected_seconds`` prices a run by the runs of this machine's last RECENT_HOURS where it has some (a new
+#: ``expected_seconds`` prices a run by this boot's runs where it has some, else by the last RECENT_HOURS' (a new
 #: session is a new machine, of another speed and load), times SAFETY.
 RECENT_HOURS = 12.0
 SAFETY = 1.25
 
 
-def expected_seconds(spec: RunSpec, records: list[dict], now: float | None = None) -> float | None:
+def expected_seconds(spec: RunSpec, records: list[dict], now: float | None = None,
+                     boot: str | None = None) -> float | None:
     """What a run of ``spec`` will take: the longest total wall time among finished runs of its method and steps,
-    on any task and dataset (evaluation differs by dataset). Runs that finished within RECENT_HOURS and counted
-    every attempt (``wall_time_s.attempts``; older records of resumed runs hold only their last) price it where
-    there are any, times SAFETY; else every such run, as they are; None without one."""
+    on any task and dataset (evaluation differs by dataset). Among runs that counted every attempt
+    (``wall_time_s.attempts``; older records of resumed runs hold only their last), those of this boot
+    (``machine.boot_id``; ``boot``, by default this machine's) price it where there are any, else those that
+    finished within RECENT_HOURS, times SAFETY; else every such run, as they are; None without one."""
     alike = [r for r in records if "wall_time_s" in r and r["spec"]["method"] == spec.method
              and r["spec"]["steps"] == spec.steps]
+    counted = [r for r in alike if "attempts" in r["wall_time_s"]]
+    boot = boot_id() if boot is None else boot
     since = (time.time() if now is None else now) - RECENT_HOURS * 3600
-    recent = [r["wall_time_s"]["total"] for r in alike if "attempts" in r["wall_time_s"]
-              and _finished_at(r) >= since]
+    this_boot = [r for r in counted if boot is not None and r.get("machine", {}).get("boot_id") == boot]
+    recent = this_boot or [r for r in counted if _finished_at(r) >= since]
     if recent:
-        return SAFETY * max(recent)
+        return SAFETY * max(r["wall_time_s"]["total"] for r in recent)
     return max((r["wall_time_s"]["total"] for r in alike), default=None)
 
 

@@ -26,7 +26,7 @@ from benchmarking.report import (
     mixed_datasets,
     unchecked_collections,
 )
-from benchmarking.runs import ONLINE, REPO_ROOT, RunSpec, finished, git_commit, run_lock, run_one
+from benchmarking.runs import ONLINE, REPO_ROOT, RunSpec, boot_id, finished, git_commit, run_lock, run_one
 from benchmarking.sweep import run_sweep
 
 
@@ -52,6 +52,7 @@ def test_sweep_writes_one_json_per_run_skips_them_on_rerun_and_renders(tiny_hopp
     assert other["dataset"]["collection_sha256"] == collection != record["dataset"]["sha256"]
     assert record["machine"]["packages"]["torch"] == torch.__version__
     assert record["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert record["machine"]["boot_id"] == boot_id() and (boot_id() is not None or sys.platform != "linux")
     assert not mixed_datasets(load_results(tmp_path))
     mtime = specs[0].result_path(tmp_path).stat().st_mtime_ns
 
@@ -103,17 +104,21 @@ def test_a_run_that_would_end_after_the_finish_time_is_not_started(tiny_hopper, 
 def test_a_run_is_priced_by_this_machines_recent_runs_that_counted_every_attempt():
     from datetime import datetime, timedelta, timezone
 
-    def record(total, hours_ago, attempts=True, method="dd"):
+    def record(total, hours_ago, attempts=True, method="dd", boot="earlier-boot"):
         spec = RunSpec(method, "Hopper", "medium", "D2", 0, steps=10)
         when = datetime.now(timezone.utc) - timedelta(hours=hours_ago)
-        return {"spec": spec.__dict__, "finished_at": when.isoformat(timespec="seconds"),
+        return {"spec": spec.__dict__, "finished_at": when.isoformat(timespec="seconds"), "machine": {"boot_id": boot},
                 "wall_time_s": {"total": total, **({"attempts": 1} if attempts else {})}}
 
     spec = RunSpec("dd", "Walker2d", "expert", "D2", 3, steps=10)
     old = [record(3000.0, 30), record(100.0, 1, attempts=False)]  # another machine; a resumed run's last attempt
-    assert sweep.expected_seconds(spec, old) == 3000.0  # nothing recent to go by: every run, as it is
+    assert sweep.expected_seconds(spec, old, boot="this-boot") == 3000.0  # nothing recent: every run, as it is
     recent = old + [record(1000.0, 2), record(800.0, 1), record(5000.0, 1, method="futuredd")]
-    assert sweep.expected_seconds(spec, recent) == pytest.approx(sweep.SAFETY * 1000.0)
+    assert sweep.expected_seconds(spec, recent, boot="this-boot") == pytest.approx(sweep.SAFETY * 1000.0)
+    # A session that starts within RECENT_HOURS of a slower machine's runs prices by its own boot's once it has one.
+    mine = recent + [record(400.0, 0.5, boot="this-boot"), record(450.0, 0.2, attempts=False, boot="this-boot")]
+    assert sweep.expected_seconds(spec, mine, boot="this-boot") == pytest.approx(sweep.SAFETY * 400.0)
+    assert sweep.expected_seconds(spec, mine, boot="another-boot") == pytest.approx(sweep.SAFETY * 1000.0)
     assert sweep.expected_seconds(spec, []) is None
 
 
