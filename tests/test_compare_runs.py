@@ -11,11 +11,11 @@ from benchmarking.runs import RunSpec
 compare = load_script("scripts/compare_runs.py")
 
 
-def write_runs(folder, method, scores, config="", kind="medium-expert", sha256=None):
+def write_runs(folder, method, scores, config="", kind="medium-expert", sha256=None, steps=100):
     """One result JSON per seed (the benchmark's layout, the fields the comparison reads); ``sha256``: the dataset
     fingerprint of every seed's run, or a dict of them by seed."""
     for seed, score in scores.items():
-        spec = RunSpec(method, "Hopper", kind, "D2", seed, 100, 10, config=config)
+        spec = RunSpec(method, "Hopper", kind, "D2", seed, steps, 10, config=config)
         path = spec.result_path(folder)
         path.parent.mkdir(parents=True, exist_ok=True)
         digest = sha256.get(seed) if isinstance(sha256, dict) else sha256
@@ -98,3 +98,16 @@ def test_seeds_restrict_a_two_folder_comparison_and_bad_arguments_say_what_is_ex
     with pytest.raises(SystemExit):
         compare.parse_args([str(a)])  # one folder needs --methods
     assert "--methods to compare two methods" in capsys.readouterr().err
+
+
+def test_runs_of_different_steps_meet_only_when_asked(tmp_path):
+    write_runs(tmp_path, "dd", {0: 10.0, 1: 11.0, 2: 12.0})
+    write_runs(tmp_path, "bc", {0: 20.0, 1: 22.0, 2: 21.0}, steps=1000)
+    write_runs(tmp_path / "short", "bc", {0: 1.0, 1: 2.0}, steps=100)  # BC at DD's steps: a side of its own
+    [equal] = compare.comparisons(tmp_path, methods=("dd", "bc"))
+    assert (equal["steps_a"], equal["steps_b"], equal["b"]) == (100, 100, [1.0, 2.0])
+    rows = compare.comparisons(tmp_path, methods=("dd", "bc"), any_steps=True)
+    assert [r["steps_b"] for r in rows] == [100, 1000]
+    assert rows[1]["diff"] == pytest.approx(10.0) and rows[1]["p_b_above"] < 0.01
+    assert "| A: DD, B: BC (A 100 steps, B 1000 steps) |" in compare.markdown(rows, tmp_path)
+    assert compare.parse_args([str(tmp_path), "--methods", "dd", "bc", "--any-steps"]).any_steps
