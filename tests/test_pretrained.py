@@ -107,3 +107,29 @@ def test_an_export_that_matches_no_run_is_an_error_and_rewrites_nothing(tmp_path
             export_pretrained.main([*argv, "--agents", str(tmp_path / "agents"), "--out", str(out)])
         assert (out / "README.md").read_text() == "the earlier notes\n" and not (out / "index.json").exists()
     assert "nothing to export" in capsys.readouterr().err
+
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.parametrize("item", export_pretrained.read_index(ROOT / "pretrained"), ids=lambda item: item["name"])
+def test_every_shipped_agent_is_its_runs_and_loads_and_plays(item):
+    """What pretrained/ ships (committed): each export is the run its index names, with that run's seed and score
+    (unless marked superseded), inference weights only, and FutureDD.load takes it to plan in its env."""
+    shipped = ROOT / "pretrained" / item["name"]
+    saved = json.loads((shipped / "agent.json").read_text())
+    assert saved["variant"] == item["name"].rsplit("-", 1)[1] and saved["seed"] == item["seed"]
+    assert all(name.startswith("ema.") for name in load_file(shipped / "weights.safetensors"))
+    if "superseded_by" not in item:
+        record = {r["run_id"]: r for r in load_results(ROOT / item["results"])}[item["run_id"]]
+        assert record["scores"]["mean_normalized"] == item["mean_normalized"]
+        assert record["git_commit"] == item["git_commit"]
+    env = gym.make(item["env_id"])
+    agent = FutureDD.load(shipped, env=env)
+    obs, _ = env.reset(seed=0)
+    state, start = None, np.array([True])
+    for _ in range(2):
+        action, state = agent.predict(obs, state=state, episode_start=start)
+        assert env.action_space.contains(action)
+        obs, *_ = env.step(action)
+        start = np.array([False])
