@@ -1,6 +1,7 @@
 """The benchmark keeps its agents (--save-agents); export_pretrained ships each cell's best seed with inference
 weights only, which FutureDD.load and enjoy.py take."""
 
+import functools
 import json
 import shutil
 import sys
@@ -112,6 +113,12 @@ def test_an_export_that_matches_no_run_is_an_error_and_rewrites_nothing(tmp_path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@functools.cache
+def runs_in(results: str) -> dict[str, dict]:
+    """The records of a committed results folder by run id, read once for every export that names it."""
+    return {r["run_id"]: r for r in load_results(ROOT / results)}
+
+
 @pytest.mark.parametrize("item", export_pretrained.read_index(ROOT / "pretrained"), ids=lambda item: item["name"])
 def test_every_shipped_agent_is_its_runs_and_loads_and_plays(item):
     """What pretrained/ ships (committed): each export is the run its index names, with that run's seed and score
@@ -121,7 +128,7 @@ def test_every_shipped_agent_is_its_runs_and_loads_and_plays(item):
     assert saved["variant"] == item["name"].rsplit("-", 1)[1] and saved["seed"] == item["seed"]
     assert all(name.startswith("ema.") for name in load_file(shipped / "weights.safetensors"))
     if "superseded_by" not in item:
-        record = {r["run_id"]: r for r in load_results(ROOT / item["results"])}[item["run_id"]]
+        record = runs_in(item["results"])[item["run_id"]]
         assert record["scores"]["mean_normalized"] == item["mean_normalized"]
         assert record["git_commit"] == item["git_commit"]
     env = gym.make(item["env_id"])
