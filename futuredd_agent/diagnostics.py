@@ -75,6 +75,12 @@ def known_when_planning(batch: dict[str, torch.Tensor], history: int, future_off
             "stream_action_valid": batch["stream_action_valid"] & (rows <= history - 2)}
 
 
+def probed_noise_levels(diffusion_steps: int) -> list[int]:
+    """The diffusion steps whose noise-prediction error ``planning_diagnostics`` reports: a quarter, half and all
+    of the way to pure noise."""
+    return sorted({diffusion_steps // 4, diffusion_steps // 2, diffusion_steps - 1})
+
+
 @torch.no_grad()
 def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, mask=None) -> dict[str, Any]:
     """How well the planning (EMA) networks denoise and plan on ``n_windows`` training windows; for DD too.
@@ -115,7 +121,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         states = torch.cat([obs, mu_q + log_std_q.exp() * draw(mu_q.shape)], dim=-1)
     planned_rows = (~history_rows & valid)[..., None].expand(-1, -1, obs_dim)
     obs_eps, obs_eps_per_dim = {}, {}
-    for k in sorted({cfg.diffusion_steps // 4, cfg.diffusion_steps // 2, cfg.diffusion_steps - 1}):
+    for k in probed_noise_levels(cfg.diffusion_steps):
         steps = torch.full((b,), k, device=device)
         noise = draw(states.shape)
         x_k = torch.where(model.known(history_rows), states, model.diffusion.q_sample(states, steps, noise))

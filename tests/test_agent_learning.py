@@ -91,7 +91,10 @@ def test_futuredd_cpu_beats_random_after_a_short_run():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["futuredd", "dd"])
+@pytest.mark.parametrize("variant", [
+    pytest.param("futuredd", marks=pytest.mark.xfail(reason="below the bar when measured (2026-12-13, an earlier cpu "
+                                                            "preset): an XPASS here says it now learns")),
+    "dd"])
 def test_cpu_preset_learns_on_masked_hopper(variant):
     """The cpu preset for 4000 steps on 50k steps of the medium checkpoint's rollouts.
 

@@ -70,7 +70,7 @@ def test_td3bc_rejects_bad_alpha_and_data_of_the_wrong_width(tiny_hopper):
     with pytest.raises(ValueError, match="alpha"):
         TD3BC(env.observation_space, env.action_space, alpha=-1.0)
     wide = gym.spaces.Box(-np.inf, np.inf, (data.observations.shape[1] + 1,))
-    with pytest.raises(ValueError, match="expects 10"):
+    with pytest.raises(ValueError, match=f"expects {wide.shape[0]}"):
         OfflineSAC(wide, env.action_space).learn(data, 5, progress_bar=False)
 
 

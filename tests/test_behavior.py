@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from offline_data.behavior import load_training_state, make_sac, refill_replay_buffer, save_training_state
+from offline_data.behavior import (
+    EVAL_EPISODES,
+    load_training_state,
+    make_sac,
+    refill_replay_buffer,
+    save_training_state,
+)
 
 
 def test_training_state_round_trip_and_resume_without_the_buffer(tmp_path):
@@ -44,7 +50,7 @@ def test_shipped_manifest_is_consistent_and_tabled():
     for task, chosen in manifest.items():
         for record in [chosen["medium"], chosen["expert"], *chosen["medium_replay"]]:
             assert (SHIPPED_DIR / record["file"]).is_file(), record["file"]
-            assert record["n_episodes"] >= 10
+            assert record["n_episodes"] >= EVAL_EPISODES
             assert abs(record["normalized"] - normalized_score(task, record["return_mean"])) < 1e-6
         assert chosen["medium_replay"][-1]["steps"] == chosen["medium"]["steps"]
         assert chosen["medium"]["return_mean"] < chosen["expert"]["return_mean"]
@@ -96,7 +102,7 @@ def test_every_checkpoint_is_evaluated_on_the_same_episodes(tmp_path):
     callback.init_callback(model)
     first, second = callback.checkpoint(), callback.checkpoint()
     assert (first.return_mean, first.return_std) == (second.return_mean, second.return_std)
-    assert first.n_episodes == 10 and first.return_std > 0  # ten different episodes
+    assert first.n_episodes == EVAL_EPISODES and first.return_std > 0  # different episodes
 
 
 def test_export_ships_the_actors_the_datasets_act_with_under_the_runs_name(tmp_path, monkeypatch):

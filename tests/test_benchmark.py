@@ -28,6 +28,7 @@ from benchmarking.report import (
 )
 from benchmarking.runs import ONLINE, REPO_ROOT, RunSpec, boot_id, finished, git_commit, run_lock, run_one
 from benchmarking.sweep import run_sweep
+from offline_data.checkpoints import dataset_version
 
 
 def _specs(methods=("bc", "td3bc"), seeds=(0,)):
@@ -215,8 +216,9 @@ def test_online_methods_take_no_dataset_and_get_one_run_per_seed():
     assert len(specs) == 8
     specs = script.specs_from(script.parse_args(["--methods", "dd", "bc", "--kinds", "medium", "--seeds", "0",
                                                  "--config", "obs_normalization=cdf"]))
-    assert [s.run_id for s in specs] == ["hopper-medium-v1-D2/dd[obs_normalization=cdf]/seed0",
-                                         "hopper-medium-v1-D2/bc/seed0"]  # the baselines have no config
+    row = RunSpec("bc", "Hopper", "medium", "D2", 0, 1, dataset_version=dataset_version("Hopper")).dataset + "-D2"
+    assert [s.run_id for s in specs] == [f"{row}/dd[obs_normalization=cdf]/seed0",
+                                         f"{row}/bc/seed0"]  # the baselines have no config
 
 
 def test_rows_whose_runs_trained_on_different_data_are_named():
@@ -486,7 +488,7 @@ def test_a_diffusion_result_of_an_older_preset_is_not_taken_as_finished(tmp_path
     assert finished(spec, tmp_path)
     older = {k: v for k, v in current.items() if k not in ("start_padding", "plan_latent")}  # before they existed
     path.write_text(json.dumps({"spec": dataclasses.asdict(spec), "config": {**older, "beta": 0.5}}))
-    with pytest.raises(ValueError, match=r"another 'cpu' preset: .*beta was 0.5, is 0.1"):
+    with pytest.raises(ValueError, match=rf"another 'cpu' preset: .*beta was 0.5, is {make_config('cpu').beta}"):
         finished(spec, tmp_path)
 
 

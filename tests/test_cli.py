@@ -1,5 +1,7 @@
 """Every script's --help shows the defaults (pomdp_envs.cli.HelpFormatter) and its description as written."""
 
+import re
+
 import pytest
 from scripts_module import load_script
 
@@ -31,5 +33,8 @@ def test_help_shows_every_default(path, before, option, default, capsys):
         _main(path)([*before, "--help"])
     assert stop.value.code == 0
     out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
-    assert f"{option} " in out and f"(default: {default})" in out
+    options = out.split(" options: ", 1)[-1]  # the option list, past the usage and the description's examples
+    entries = re.split(r" (?=-{1,2}[a-z])", options)  # an entry per option
+    entry = next((e for e in entries if e.startswith(f"{option} ")), None)
+    assert entry is not None and f"(default: {default})" in entry, entry
     assert "(default: None)" not in out and "(default: False)" not in out

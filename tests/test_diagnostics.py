@@ -8,7 +8,12 @@ from conftest import HOPPER_FULL_DIM
 
 from futuredd_agent import FutureDD
 from futuredd_agent.data import WindowSampler
-from futuredd_agent.diagnostics import known_when_planning, latent_diagnostics, planning_diagnostics
+from futuredd_agent.diagnostics import (
+    known_when_planning,
+    latent_diagnostics,
+    planning_diagnostics,
+    probed_noise_levels,
+)
 
 
 def trained_agent(episodes, **overrides) -> FutureDD:
@@ -56,7 +61,8 @@ def test_diagnostics_need_a_trained_agent_with_a_latent(hopper_random_episodes):
 def test_planning_diagnostics_see_a_broken_denoiser_and_a_broken_inverse(hopper_random_episodes, variant):
     agent = trained_agent(hopper_random_episodes, variant=variant)
     base = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
-    assert set(base["obs_eps_mse"]) == {"5", "10", "19"} and base["n_windows"] == 32
+    levels = [str(k) for k in probed_noise_levels(agent.config.diffusion_steps)]
+    assert list(base["obs_eps_mse"]) == levels and len(levels) == 3 and base["n_windows"] == 32
     assert all(np.isfinite(v) for v in [*base["obs_eps_mse"].values(), base["plan_next_obs_mse"]])
     per_dim = base["obs_eps_mse_per_dim"]  # every planned row has every channel: the channels' mean is the mean
     assert all(len(per_dim[k]) == agent.ema.obs_dim and np.mean(per_dim[k]) == pytest.approx(base["obs_eps_mse"][k])
@@ -66,8 +72,9 @@ def test_planning_diagnostics_see_a_broken_denoiser_and_a_broken_inverse(hopper_
     broken = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)
     assert all(broken["obs_eps_mse"][k] > base["obs_eps_mse"][k] + 5.0 for k in base["obs_eps_mse"])
     agent.ema.unet.forward = lambda x, *args: forward(x, *args) + 3.0 * (torch.arange(x.shape[-1]) == 2)  # dim 2 only
-    one = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)["obs_eps_mse_per_dim"]["19"]
-    assert int(np.argmax(np.subtract(one, per_dim["19"]))) == 2 and one[2] > per_dim["19"][2] + 5.0
+    last = levels[-1]  # the noisiest level
+    one = planning_diagnostics(agent, hopper_random_episodes, n_windows=32)["obs_eps_mse_per_dim"][last]
+    assert int(np.argmax(np.subtract(one, per_dim[last]))) == 2 and one[2] > per_dim[last][2] + 5.0
     agent.ema.unet.forward = forward
     with torch.no_grad():
         agent.ema.inverse[-1].bias.add_(2.0)  # actions off by 2: the inverse's own error shows it
@@ -112,7 +119,8 @@ def test_diagnose_script_trains_saves_and_reloads(tiny_hopper, tmp_path):
               "--root", str(root), "--windows", "16", "--train-steps", "2", "--set", "latent_dim=0", "batch_size=4"]
     main([*masked, "--out", str(tmp_path / "drop.json")])
     drop = json.loads((tmp_path / "drop.json").read_text())
-    assert drop["mask"] == "drop:0,1" and len(drop["planning"]["obs_eps_mse_per_dim"]["19"]) == HOPPER_FULL_DIM - 2
+    per_dim = drop["planning"]["obs_eps_mse_per_dim"]
+    assert drop["mask"] == "drop:0,1" and {len(v) for v in per_dim.values()} == {HOPPER_FULL_DIM - 2}
 
 
 def test_the_encoder_z_plan_bypasses_the_prior_and_dd_has_none(hopper_random_episodes):

@@ -28,7 +28,7 @@ def test_the_grid_is_seed_major_with_full_state_dd_on_three_seeds_and_the_online
     steps = Counter((s.method, s.steps) for s in offline)
     assert {m for m, n in steps if n == figure2.DIFFUSION_STEPS} == set(figure2.DIFFUSION)
     assert {m for m, n in steps if n == figure2.BASELINE_STEPS} == set(figure2.BASELINES)
-    assert all(s.eval_episodes == 10 and s.preset == "cpu" and not s.config for s in specs)
+    assert all(s.eval_episodes == figure2.EPISODES and s.preset == "cpu" and not s.config for s in specs)
 
 
 def test_every_committed_figure2_result_is_a_finished_run_of_the_grid():

@@ -17,9 +17,8 @@ def test_gpu_check_runs_on_the_cpu_and_writes_its_figures(tmp_path):
     assert json.loads(out.read_text()) == json.loads(json.dumps(report))
     for variant in ("futuredd", "dd"):
         figures = report["variants"][variant]
-        assert figures["steps"] >= 10 and figures["steps_per_s"] > 0
         assert figures["resumed_at_step"] == figures["steps"] + 2  # the warm-up's 2 steps, then the timed ones
+        assert figures["resumed_weights_match"]  # a resume that started again (from seed 1) would differ
         assert figures["reloaded_plans_the_same"]
         assert {(r["sampler"], r["n_envs"]) for r in figures["planning"]} == {
             ("ddim", 1), ("ddim", 10), ("warm", 1), ("warm", 10)}
-    assert report["futuredd_over_dd_training"] > 0

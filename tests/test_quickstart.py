@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 from conftest import HOPPER_FULL_DIM
+from scripts_module import load_script
 
 from benchmarking.runs import LOCKS, RunSpec
 from offline_data.checkpoints import dataset_version
@@ -54,7 +55,8 @@ def test_the_readme_user_loop_runs_on_the_saved_agent(smoke_run, monkeypatch):
     monkeypatch.chdir(cwd)
     namespace = {}
     exec(readme_block('FutureDD.load("runs/quickstart/agents/futuredd"'), namespace)  # noqa: S102 - our README
-    assert namespace["done"] and namespace["agent"].num_timesteps == 10  # the smoke run's 10 gradient steps
+    smoke_steps = load_script("scripts/quickstart.py").SIZES["smoke"][2]
+    assert namespace["done"] and namespace["agent"].num_timesteps == smoke_steps  # the smoke run's gradient steps
 
 
 def test_the_readme_pomdp_envs_snippet_runs():

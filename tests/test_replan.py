@@ -31,13 +31,13 @@ def test_replanned_sets_planning_fields_and_inference_settings_and_refuses_the_r
 
 
 def test_every_setting_plays_the_same_episodes_and_writes_its_json(replan, saved, tmp_path, capsys):
-    replan.main(["--agents", str(saved), "--env", "pomdp_envs/Hopper-D2-v0", "--episodes", "2",
+    replan.main(["--agents", str(saved), "--env", "pomdp_envs/Hopper-D2-v0", "--episodes", "2", "--seed", "1234",
                  "--plan", "", "start_padding=first", "--out", str(tmp_path)])
     records = {p.stem: json.loads(p.read_text()) for p in (tmp_path / "hopper-medium-D2/futuredd/seed0").glob("*.json")}
     assert set(records) == {"as_saved", "start_padding=first"}
     assert records["start_padding=first"]["config"]["start_padding"] == "first"
     assert records["as_saved"]["config"]["start_padding"] == "none"
-    assert all(r["scores"]["seed"] == 1000 and len(r["scores"]["returns"]) == 2 for r in records.values())
+    assert all(r["scores"]["seed"] == 1234 and len(r["scores"]["returns"]) == 2 for r in records.values())
     assert capsys.readouterr().out.splitlines()[0] == "| agent | as saved | start_padding=first |"
 
 
@@ -47,11 +47,11 @@ def test_trace_gives_each_steps_action_the_planned_and_the_real_next_observation
 
     from futuredd_agent import FutureDD
 
-    env_id = "pomdp_envs/Hopper-D2-v0"
-    rows = replan.trace(FutureDD.load(saved), env_id, seed=1000, steps=4)
+    env_id, seed = "pomdp_envs/Hopper-D2-v0", 1234
+    rows = replan.trace(FutureDD.load(saved), env_id, seed=seed, steps=4)
     assert [r["step"] for r in rows] == list(range(len(rows))) and 1 <= len(rows) <= 4
     agent, env = FutureDD.load(saved), gym.make(env_id)  # the same episode played by hand
-    obs, _ = env.reset(seed=1000)
+    obs, _ = env.reset(seed=seed)
     state = None
     for step, row in enumerate(rows):
         action, state = agent.predict(obs[None], state=state, episode_start=np.array([step == 0]))
@@ -63,7 +63,8 @@ def test_trace_gives_each_steps_action_the_planned_and_the_real_next_observation
         assert np.allclose(row["next"], obs) and np.allclose(row["planned_next"], planned)
         assert row["gap"] == pytest.approx(np.max(np.abs(planned - obs)), rel=1e-5)
 
-    replan.main(["--agents", str(saved), "--env", env_id, "--plan", "", "--trace", "3", "--out", str(tmp_path)])
+    replan.main(["--agents", str(saved), "--env", env_id, "--plan", "", "--trace", "3", "--seed", str(seed),
+                 "--out", str(tmp_path)])
     record = json.loads((tmp_path / "hopper-medium-D2/futuredd/seed0/as_saved.trace.json").read_text())
-    assert record["seed"] == 1000 and [r["action"] for r in record["steps"]] == [r["action"] for r in rows[:3]]
+    assert record["seed"] == seed and [r["action"] for r in record["steps"]] == [r["action"] for r in rows[:3]]
     assert "| step | action | planned next obs[0] |" in capsys.readouterr().out
