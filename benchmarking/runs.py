@@ -78,6 +78,8 @@ class RunSpec:
         if self.dataset_version < 0 or (not offline and self.dataset_version):
             raise ValueError(f"dataset_version is a dataset's version, 0 or more, and 0 for online methods; "
                              f"got {self.dataset_version}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0 (the episode seeds follow it); got {self.seed}")
         if self.steps < 1 or self.eval_episodes < 1:
             raise ValueError(f"steps and eval_episodes must be positive; got {self.steps}, {self.eval_episodes}")
 

@@ -19,7 +19,11 @@ def _meta(path: Path) -> tuple[str, dict[str, Any]]:
     """``("futuredd" | "baseline", its JSON)``."""
     for kind, name in (("futuredd", AGENT_JSON), ("baseline", BASELINE_JSON)):
         if (path / name).is_file():
-            return kind, read_json(path / name)
+            meta = read_json(path / name)
+            if not isinstance(meta, dict):
+                raise ValueError(f"{path / name} is corrupt: a saved model's JSON is an object, not "
+                                 f"{type(meta).__name__}")
+            return kind, meta
     raise FileNotFoundError(f"{path} is not a saved model: expected a directory with {AGENT_JSON} (FutureDD) or "
                             f"{BASELINE_JSON} (a baseline)")
 

@@ -89,6 +89,8 @@ class FutureDD:
                             f"(policy, env); {type(self).__name__}.from_env(env) takes both and the mask from an env")
         box_to_dict(observation_space), box_to_dict(action_space)  # validates both
         variant = self._variant(variant)
+        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+            raise ValueError(f"seed must be an int >= 0; got {seed!r}")
         mask = as_mask(mask)
         self.observation_space, self.action_space = observation_space, action_space
         self.config = make_config(config, variant, **overrides)
@@ -428,6 +430,9 @@ class FutureDD:
         sampler, steps = self._check_sampler(self.sampler if sampler is None else sampler,
                                              self.sampling_steps if sampling_steps is None else sampling_steps)
         weight = self.guidance_weight if guidance_weight is None else guidance_weight
+        for name, value in (("target_return", target), ("guidance_weight", weight)):
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise TypeError(f"{name} must be a number; got {value!r}")
         if not np.isfinite(target):  # NaN would plan NaN actions
             raise ValueError(f"target_return must be finite; got {target}")
         if not (np.isfinite(weight) and weight >= 0):
@@ -571,7 +576,8 @@ class FutureDD:
             for name in ("target_return", "guidance_weight"):
                 if inference.get(name) is not None:
                     inference[name] = float(inference[name])
-        except (KeyError, TypeError, ValueError) as err:
+            saved_normalizer = meta["obs_normalizer"]
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"{path / AGENT_JSON} is corrupt or not a FutureDD agent: {err!r}") from err
         if env is not None:
             for name, saved in (("observation", observation_space), ("action", action_space)):
@@ -583,14 +589,19 @@ class FutureDD:
 
             check_env_mask(mask, env, path)  # same-size masks may keep other dims
         # The variant's overrides are already in the saved config; applying them again changes nothing.
-        agent = cls(observation_space, action_space, config=config, variant=variant, seed=seed, device=device,
-                    mask=mask)
+        try:
+            agent = cls(observation_space, action_space, config=config, variant=variant, seed=seed, device=device,
+                        mask=mask)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{path / AGENT_JSON} does not make a {cls.__name__} (a corrupt file, or another "
+                             f"class's): {err}") from err
         tensors = read_tensors(path / WEIGHTS)
         load_state_strict(agent.model, tensors, "ema." if meta.get("inference_only") else "model.", path / WEIGHTS)
         load_state_strict(agent.ema, tensors, "ema.", path / WEIGHTS)
-        if meta["obs_normalizer"] is not None:
+        if saved_normalizer is not None:
             try:
-                agent.obs_normalizer = normalizer_from_dict(meta["obs_normalizer"], config.obs_normalization)
+                agent.obs_normalizer = normalizer_from_dict(saved_normalizer, config.obs_normalization,
+                                                            observation_space.shape[0])
             except (KeyError, TypeError, ValueError) as err:
                 raise ValueError(f"{path / AGENT_JSON} has a corrupt observation normalizer: {err}") from err
         agent.num_timesteps = num_timesteps
@@ -627,7 +638,8 @@ class FutureDD:
         weights, tensors = read_tensors(directory / WEIGHTS), read_tensors(directory / TRAINER_WEIGHTS)
         try:
             config = FutureDDConfig.from_dict(meta["config"])
-            obs_normalizer = normalizer_from_dict(meta["obs_normalizer"], config.obs_normalization)
+            obs_normalizer = normalizer_from_dict(meta["obs_normalizer"], config.obs_normalization,
+                                                  self.observation_space.shape[0])
             num_timesteps = int(meta["num_timesteps"])
             optimizer_state = unflatten_state(trainer["optimizer"], tensors)
             torch_rng, data_rng, dataset = tensors["torch_rng"], trainer["data_rng"], trainer.get("dataset")

@@ -86,9 +86,16 @@ class Normalizer:
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "limits", "low": self.low.tolist(), "high": self.high.tolist()}
 
+    @property
+    def dim(self) -> int:
+        return len(self.low)
+
     @classmethod
     def from_dict(cls, data) -> Normalizer:
-        return cls(np.asarray(data["low"], dtype=np.float32), np.asarray(data["high"], dtype=np.float32))
+        low, high = (np.asarray(data[k], dtype=np.float32) for k in ("low", "high"))
+        if low.ndim != 1 or low.shape != high.shape or not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError("a limits normalizer needs finite low and high lists of one length")
+        return cls(low, high)
 
 
 #: Probabilities at which CDFNormalizer keeps each dim's quantiles: a piecewise-linear CDF of 1024 pieces.
@@ -146,21 +153,33 @@ class CDFNormalizer:
         if len(values) != len(probs) or any(v.shape != p.shape or v.ndim != 1 or not len(v)
                                             for v, p in zip(values, probs, strict=True)):
             raise ValueError("a CDF normalizer needs, per dim, equally long non-empty lists of values and probs")
+        if not all(np.isfinite(v).all() and np.isfinite(p).all() for v, p in zip(values, probs, strict=True)):
+            raise ValueError("a CDF normalizer's values and probs must be finite")
         return cls(values, probs)
+
+    @property
+    def dim(self) -> int:
+        return len(self.values)
 
 
 #: ``FutureDDConfig.obs_normalization`` -> the normalizer class it fits.
 OBS_NORMALIZERS = {"limits": Normalizer, "cdf": CDFNormalizer}
 
 
-def normalizer_from_dict(data, expected: str) -> Normalizer | CDFNormalizer:
+def normalizer_from_dict(data, expected: str, dim: int) -> Normalizer | CDFNormalizer:
     """A saved observation normalizer, which must be of the ``expected`` kind (the config's
-    ``obs_normalization``); one without a ``kind`` is a limits normalizer, as every one saved before the CDF's."""
+    ``obs_normalization``) and cover ``dim`` dims; one without a ``kind`` is a limits normalizer, as every one
+    saved before the CDF's."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a saved normalizer is a JSON object; got {type(data).__name__}")
     kind = data.get("kind", "limits")
     if kind != expected:
         raise ValueError(f"the saved observation normalizer is {kind!r} where the config's obs_normalization is "
                          f"{expected!r}")
-    return OBS_NORMALIZERS[kind].from_dict(data)
+    normalizer = OBS_NORMALIZERS[kind].from_dict(data)
+    if normalizer.dim != dim:
+        raise ValueError(f"it covers {normalizer.dim} dims; the observation space has {dim}")
+    return normalizer
 
 
 def returns_to_go(rewards: np.ndarray, terminated: bool, config: FutureDDConfig) -> np.ndarray:

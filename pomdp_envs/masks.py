@@ -119,6 +119,8 @@ class ObservationMask:
                 raise ValueError(
                     f"'random:<K>' needs 0 <= K < {layout.size} (the observation size); got K={n_drop}"
                 )
+            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+                raise ValueError(f"mask_seed must be an int >= 0; got {seed!r}")
             dropped = np.random.default_rng(seed).choice(layout.size, size=n_drop, replace=False)
             kept = everything - {int(i) for i in dropped}
         else:

@@ -34,6 +34,7 @@ import torch
 from futuredd_agent import FutureDD, make_config
 from futuredd_agent.config import parse_overrides
 from futuredd_agent.data import WindowSampler
+from pomdp_envs.cli import positive_int
 
 SAMPLERS = (("ddpm", None), ("ddim", 10), ("ddim", 5), ("warm", 5), ("warm", 3), ("warm", 2))
 
@@ -192,7 +193,7 @@ def main(argv=None) -> None:
                                      formatter_class=type("Formatter", (argparse.RawDescriptionHelpFormatter,
                                                                         argparse.ArgumentDefaultsHelpFormatter), {}))
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"])
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     parser.add_argument("--paper-batch", type=int, default=None,
                         help="training batch for the paper preset (default: its own, 32)")
     parser.add_argument("--paper-planning", action="store_true",

@@ -29,7 +29,7 @@ from offline_data.checkpoints import dataset_version
 from offline_data.collect import ActorPolicy, collect_kind, dataset_id, segments, source_env_id
 from offline_data.minari_write import minari_root, write_dataset
 from offline_data.references import reference_scores
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 
 def bench_minari(task: str, kind: str, steps: int, seed: int, root: Path) -> dict:
@@ -90,7 +90,7 @@ def main(argv=None) -> None:
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--vector-mode", default="sync", choices=["sync", "async"],
                         help="async (one process per env) pays off only with free cores")
-    parser.add_argument("--workers", type=int, default=os.cpu_count(),
+    parser.add_argument("--workers", type=positive_int, default=os.cpu_count(),
                         help="processes of the multi-process row (default: one per core)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/bench/collect.json")

@@ -54,8 +54,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--dataset-version", type=int, default=None,
                         help="the datasets' version, pomdp/<task>/<kind>-v<N> (default: each task's current one)")
     parser.add_argument("--backend", default="local", choices=BACKENDS)
-    parser.add_argument("--workers", type=int, default=2, help="runs at once (local processes or Ray CPUs)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--workers", type=positive_int, default=2, help="runs at once (local processes or Ray CPUs)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads per run")
     parser.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     parser.add_argument("--save-agents", default=None,
                         help="keep every run's trained agent under this folder, as <folder>/<run id>; "

@@ -35,7 +35,7 @@ def main(argv=None) -> None:
                         help="D4RL's sizes: 1M steps, 2M for medium-expert, medium's training steps for medium-replay")
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--vector-mode", default="sync", choices=["sync", "async"])
-    parser.add_argument("--workers", type=int, default=1,
+    parser.add_argument("--workers", type=positive_int, default=1,
                         help="collection processes (one per core); the episodes depend on this number")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--version", type=int, default=None,

@@ -29,7 +29,7 @@ from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root
 from offline_data.safe_io import write_json
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 
 def main(argv=None) -> None:
@@ -47,7 +47,7 @@ def main(argv=None) -> None:
     parser.add_argument("--save", default=None, help="where to save a trained agent")
     parser.add_argument("--windows", type=int, default=512)
     parser.add_argument("--episodes", type=int, default=0, help="evaluation episodes (0: none)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     parser.add_argument("--device", default="cpu", help="torch device to load or train the agent on")
     parser.add_argument("--out", default="runs/diagnose_latent.json")
     args = parser.parse_args(argv)

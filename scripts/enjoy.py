@@ -28,7 +28,7 @@ import numpy as np
 import pomdp_envs  # noqa: F401  (registers the ids; picks a headless GL backend)
 from benchmarking.harness import default_ref_scores
 from benchmarking.saved import load_model, trained_env
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -43,7 +43,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--stochastic", action="store_true",
                         help="predict with deterministic=False; for FutureDD this changes only how z is drawn under "
                              "plan_latent='mean' (the cpu preset always samples z, from the episode's seeded stream)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     parser.add_argument("--device", default="cpu", help="torch device to load the model on")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.threads < 1 or (args.max_steps is not None and args.max_steps < 1):

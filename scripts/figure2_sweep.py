@@ -19,7 +19,7 @@ from collections import Counter
 from benchmarking.figure2 import BASELINES, DIFFUSION, KINDS, ONLINE_METHOD, SEEDS, TASKS, figure2_specs
 from benchmarking.runs import finished
 from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -38,8 +38,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--save-agents", default="runs/figure2/agents",
                         help="keep every run's trained agent under this folder, as <folder>/<run id>")
     parser.add_argument("--root", default=None, help="Minari datasets root")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--workers", type=positive_int, default=2)
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads per run")
     parser.add_argument("--backend", default="local", choices=BACKENDS)
     parser.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     add_finish_by(parser)

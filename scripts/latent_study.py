@@ -33,7 +33,7 @@ from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
 from offline_data.safe_io import write_json
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 #: name -> (benchmark method, FutureDD config overrides on top of the cpu preset). "futuredd" is the paper's
 #: algorithm at the cpu preset; the others each add mechanisms that are off in the paper preset.
@@ -213,7 +213,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="results/latent_study")
     parser.add_argument("--agents", default="runs/latent_study/agents", help="where the trained agents go")
     parser.add_argument("--root", default=None, help="Minari datasets root")
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument("--diagnose-only", action="store_true",
                         help="train nothing: diagnose the listed runs that are finished and have a saved agent")

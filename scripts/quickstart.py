@@ -29,7 +29,7 @@ from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.build import build_datasets, format_built
 from offline_data.checkpoints import dataset_version
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 TASK, KIND, MASK = "Hopper", "medium-expert", "D2"
 METHODS = ("futuredd", "dd")
@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--smoke", action="store_true", help="tiny sizes: checks that everything runs")
     parser.add_argument("--out", default="runs/quickstart", help="where the dataset, results, agents and plot go")
-    parser.add_argument("--workers", type=int, default=2, help="methods trained at once (one core each)")
+    parser.add_argument("--workers", type=positive_int, default=2, help="methods trained at once (one core each)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     data_steps, num_envs, train_steps, episodes, limit = SIZES["smoke" if args.smoke else "full"]

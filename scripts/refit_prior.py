@@ -19,7 +19,7 @@ from pathlib import Path
 from benchmarking.refit import refit_run
 from futuredd_agent.checkpoint import read_json
 from futuredd_agent.config import parse_overrides
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -30,7 +30,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", default="results/prior_refit", help="results directory (one JSON per run)")
     parser.add_argument("--save-agents", default=None, help="keep each refit agent under <folder>/<run id>")
     parser.add_argument("--root", default=None, help="Minari datasets root")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     args = parser.parse_args(argv)
     if args.steps < 1:
         parser.error(f"--steps must be at least 1; got {args.steps}")

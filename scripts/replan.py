@@ -33,7 +33,7 @@ from futuredd_agent import FutureDD
 from futuredd_agent.agent import INFERENCE_SETTINGS
 from futuredd_agent.config import parse_overrides
 from offline_data.safe_io import write_json
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 #: Config fields that planning reads and a trained agent's weights do not fix. start_padding changes training
 #: windows too: set after training, it asks how an agent trained without it plans with it.
@@ -96,7 +96,7 @@ def main(argv=None) -> None:
     parser.add_argument("--plan", nargs="+", default=[""], help='settings, each "key=value,key=value"; "" as saved')
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=1000, help="episode i plays seed SEED + i")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     parser.add_argument("--trace", type=int, default=None, metavar="N",
                         help="play episode --seed for N steps and print each step's plan against what came")
     parser.add_argument("--out", default="runs/replan")

@@ -29,7 +29,7 @@ from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
 from offline_data.safe_io import write_json
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 #: (sampler, denoising steps); None: all K steps.
 SAMPLERS = (("ddpm", None), ("ddim", 10), ("ddim", 5), ("warm", 5), ("warm", 3), ("warm", 2))
@@ -123,7 +123,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="results/sampler_quality")
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--agents", default="runs/sampler_quality/agents", help="where the trained agents go")
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--speed", default="runs/bench/agent.json", help="bench_agent.py's JSON, for actions/s")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)

@@ -50,7 +50,7 @@ from offline_data.checkpoints import (
 )
 from offline_data.safe_io import atomic_path, recover
 from offline_data.sb3_logs import resumable_logger
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 
 def train(args) -> None:
@@ -137,7 +137,7 @@ def main(argv=None) -> None:
     t.add_argument("--total-steps", type=int, default=1_000_000)
     t.add_argument("--checkpoint-every", type=int, default=20_000)
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--threads", type=int, default=1, help="torch threads (run two envs at once with 1 each)")
+    t.add_argument("--threads", type=positive_int, default=1, help="torch threads (run two envs at once with 1 each)")
     t.add_argument("--resume", action="store_true")
     t.add_argument("--tensorboard", action="store_true")
     t.add_argument("--no-progress", action="store_true")

@@ -35,7 +35,7 @@ from benchmarking.report import load_results
 from benchmarking.runs import RunSpec
 from offline_data.minari_write import minari_root
 from offline_data.safe_io import write_json
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 #: Validation episodes of a run: VALIDATION_SEED + its test episodes' seeds (``RunSpec.episode_seed`` + i), so
 #: the two never meet.
@@ -157,7 +157,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="results/guidance_tuning")
     parser.add_argument("--apply", default=None, help="re-evaluate every run at its chosen setting, into here")
     parser.add_argument("--root", default=None, help="Minari datasets root")
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--workers", type=positive_int, default=1)
     args = parser.parse_args(argv)
     results, agents, out = Path(args.results), Path(args.agents), Path(args.out)
     records = [r for r in load_results(results) if config_name(r) in args.configs and r["spec"]["kind"] in args.kinds]

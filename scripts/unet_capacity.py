@@ -22,7 +22,7 @@ import torch
 from futuredd_agent import make_config
 from futuredd_agent.nets import TemporalUnet
 from offline_data.safe_io import write_json
-from pomdp_envs.cli import HelpFormatter
+from pomdp_envs.cli import HelpFormatter, positive_int
 
 
 def channel_errors(channels: int, width: int, full_skip: bool, *, steps: int, seed: int, batch: int = 64,
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     parser.add_argument("--skips", choices=["no", "yes"], nargs="+", default=["no", "yes"])
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     parser.add_argument("--out", type=Path, default=Path("results/unet_capacity"))
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)

@@ -280,15 +280,42 @@ def test_load_errors_are_clear(trained, tmp_path):
             FutureDD.load(tmp_path / name)
     for name, edit in (("h", {"num_timesteps": None}), ("i", {"variant": None}),
                        ("j", {"inference": {"target_return": "high"}}),
-                       ("k", {"inference": {"sampler": "euler"}})):
+                       ("k", {"inference": {"sampler": "euler"}}), ("l", {"inference": []}), ("m", {"seed": "abc"}),
+                       ("n", {"obs_normalizer": None}), ("o", {"obs_normalizer": []})):
         trained.save(tmp_path / name)
         meta = json.loads((tmp_path / name / AGENT_JSON).read_text())
         meta.update(edit)
-        if edit == {"variant": None}:
-            del meta["variant"]
+        if edit in ({"variant": None}, {"obs_normalizer": None}):
+            del meta[next(iter(edit))]
         (tmp_path / name / AGENT_JSON).write_text(json.dumps(meta))
         with pytest.raises(ValueError, match="corrupt"):
             FutureDD.load(tmp_path / name)
+
+
+def _nan_in_first_dim(normalizer: dict) -> None:
+    key = "values" if normalizer.get("kind") == "cdf" else "low"
+    first = normalizer[key][0]
+    normalizer[key][0] = [float("nan"), *first[1:]] if isinstance(first, list) else float("nan")
+
+
+def _one_dim_short(normalizer: dict) -> None:
+    for key in ("low", "high", "values", "probs"):
+        if key in normalizer:
+            normalizer[key] = normalizer[key][:-1]
+
+
+@pytest.mark.parametrize("damage, message", [(_nan_in_first_dim, "finite"),
+                                             (_one_dim_short, "covers {short} dims; the observation space has {dim}")])
+def test_a_saved_normalizer_that_would_plan_nan_or_misread_observations_is_refused_at_load(trained, tmp_path,
+                                                                                           damage, message):
+    """Both loaded once without a word: one planned NaN actions, the other blamed the user's observations."""
+    trained.save(tmp_path / "a")
+    meta = json.loads((tmp_path / "a" / AGENT_JSON).read_text())
+    damage(meta["obs_normalizer"])
+    (tmp_path / "a" / AGENT_JSON).write_text(json.dumps(meta))
+    dim = trained.observation_space.shape[0]
+    with pytest.raises(ValueError, match="corrupt observation normalizer.*" + message.format(short=dim - 1, dim=dim)):
+        FutureDD.load(tmp_path / "a")
 
 
 def test_load_checks_a_vector_envs_mask_and_one_envs_spaces(trained, tmp_path):
@@ -343,6 +370,10 @@ def test_predict_rejects_a_non_finite_target_or_a_negative_guidance_weight(train
                                ({"guidance_weight": -1.0}, "guidance_weight must be finite and >= 0; got -1.0"),
                                ({"guidance_weight": np.inf}, "guidance_weight must be finite and >= 0; got inf")):
         with pytest.raises(ValueError, match=re.escape(message)):
+            trained.predict(np.zeros(HOPPER_D2_DIM), episode_start=[True], **overrides)
+    for overrides in ({"target_return": "high"}, {"guidance_weight": "1.2"}, {"target_return": True}):
+        name, value = next(iter(overrides.items()))
+        with pytest.raises(TypeError, match=re.escape(f"{name} must be a number; got {value!r}")):
             trained.predict(np.zeros(HOPPER_D2_DIM), episode_start=[True], **overrides)
 
 

@@ -80,6 +80,13 @@ def test_learn_refuses_a_step_count_that_is_no_count(total_steps):
     assert agent.num_timesteps == 0
 
 
+@pytest.mark.parametrize("seed", [-1, 1.5, "3", True, None])
+def test_a_seed_that_is_no_seed_is_refused_by_name(seed):
+    env = gym.make(D2)
+    with pytest.raises(ValueError, match="seed must be an int >= 0"):  # not numpy's SeedSequence, frames deep
+        FutureDD(env.observation_space, env.action_space, seed=seed, **TINY)
+
+
 def test_the_fixed_variant_classes_build_save_and_load_as_their_variant(tmp_path):
     env = gym.make(D2)
     dd = DecisionDiffuser(env.observation_space, env.action_space, mask=D2, **TINY)

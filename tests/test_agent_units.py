@@ -427,15 +427,26 @@ def test_the_cdf_normalizer_keeps_point_masses_and_constant_dims_apart():
 def test_saved_normalizers_come_back_of_their_kind_and_a_mismatch_or_bad_one_is_refused():
     data = _flipped_angle_data(500)
     for kind, cls in OBS_NORMALIZERS.items():
-        back = normalizer_from_dict(json.loads(json.dumps(cls.fit(data).to_dict())), kind)
+        back = normalizer_from_dict(json.loads(json.dumps(cls.fit(data).to_dict())), kind, data.shape[1])
         assert isinstance(back, cls) and np.array_equal(back.normalize(data), cls.fit(data).normalize(data))
     old = {"low": [0.0, 0.0], "high": [1.0, 1.0]}  # saved before normalizers had a kind
-    assert isinstance(normalizer_from_dict(old, "limits"), Normalizer)
+    assert isinstance(normalizer_from_dict(old, "limits", 2), Normalizer)
     with pytest.raises(ValueError, match="'limits' where the config's obs_normalization is 'cdf'"):
-        normalizer_from_dict(old, "cdf")
+        normalizer_from_dict(old, "cdf", 2)
     bad = {**CDFNormalizer.fit(data).to_dict(), "probs": [[0.5], [0.5]]}
     with pytest.raises(ValueError, match="equally long"):
-        normalizer_from_dict(bad, "cdf")
+        normalizer_from_dict(bad, "cdf", data.shape[1])
+    with pytest.raises(ValueError, match="covers 2 dims; the observation space has 3"):
+        normalizer_from_dict(old, "limits", 3)
+    for broken in ({**old, "low": [0.0, float("nan")]}, {**old, "high": [1.0]}):
+        with pytest.raises(ValueError, match="finite low and high lists of one length"):
+            normalizer_from_dict(broken, "limits", 2)
+    cdf = CDFNormalizer.fit(data).to_dict()
+    with pytest.raises(ValueError, match="must be finite"):
+        normalizer_from_dict({**cdf, "values": [[float("nan"), *cdf["values"][0][1:]], *cdf["values"][1:]]}, "cdf",
+                             data.shape[1])
+    with pytest.raises(ValueError, match="a JSON object"):
+        normalizer_from_dict([], "limits", 2)
 
 
 def test_obs_normalization_is_checked_and_both_presets_use_decision_diffusers_cdf():

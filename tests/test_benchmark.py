@@ -209,6 +209,8 @@ def test_online_methods_take_no_dataset_and_get_one_run_per_seed():
         RunSpec("sac_online", "Hopper", "medium", "D2", 0, steps=10)
     with pytest.raises(ValueError, match="unknown dataset kind"):
         RunSpec("td3bc", "Hopper", ONLINE, "D2", 0, steps=10)
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        RunSpec("td3bc", "Hopper", "medium", "D2", -1, steps=10)
     script = load_script("scripts/benchmark.py")
     specs = script.specs_from(script.parse_args(["--methods", "dd", "sac_online", "--seeds", "0", "1"]))
     assert [(s.method, s.kind, s.seed) for s in specs if s.seed == 0] == [

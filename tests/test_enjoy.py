@@ -3,6 +3,7 @@ returns and normalized scores, caps episodes with --max-steps and records MP4s w
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import gymnasium as gym
@@ -83,6 +84,16 @@ def test_enjoy_refuses_an_env_the_model_was_not_trained_for(saved):
         enjoy.main([str(saved), "--max-steps", "2"])
     with pytest.raises(SystemExit, match="Did you mean: `Hopper-D2`"):
         enjoy.main([str(saved / "futuredd"), "--env", "pomdp_envs/Hoper-D2-v0", "--max-steps", "2"])
+
+
+def test_enjoy_names_a_corrupt_checkpoint(saved, tmp_path):
+    for model in ("futuredd", "td3bc"):
+        broken = tmp_path / model
+        shutil.copytree(saved / model, broken)
+        json_file = next(broken.glob("*.json"))
+        json_file.write_text("[]")  # valid JSON, not a checkpoint's
+        with pytest.raises(SystemExit, match=f"{json_file} is corrupt"):
+            enjoy.main([str(broken), "--max-steps", "2"])
 
 
 @pytest.mark.skipif(headless_backend() is None and not has_display(), reason=f"no OpenGL backend: {INSTALL_HINT}")

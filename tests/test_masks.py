@@ -278,6 +278,9 @@ def test_random_mask_is_fixed_by_mask_seed_through_gym_make(make):
             make("pomdp_envs/Hopper-v0", mask=mask, mask_seed=1)
     with pytest.raises(ValueError, match="unknown mask 'radnom:3'"):  # a typo is named as one, seed or not
         make("pomdp_envs/Hopper-v0", mask="radnom:3", mask_seed=1)
+    for seed in (-1, "3", 1.5):  # numpy's SeedSequence error, a dozen frames deep, never named mask_seed
+        with pytest.raises(ValueError, match="mask_seed must be an int >= 0"):
+            make("pomdp_envs/Hopper-v0", mask="random:3", mask_seed=seed)
 
 
 def test_mask_round_trips_through_json_dict():
