@@ -352,6 +352,8 @@ def render_results(out: str | Path) -> str:
     """table.md: the scores, then the POMDP gap where DD ran on the full state (mask F) too; one plot per task."""
     out = Path(out)
     records = load_results(out)
+    if not records:
+        raise FileNotFoundError(f"no run results (<dataset>/<method>/seed<N>.json) under {out}")
     parts = [markdown_table(records)]
     mixed = mixed_datasets(records)
     if mixed:  # said in the table, where a reader of the numbers sees it

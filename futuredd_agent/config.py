@@ -291,6 +291,9 @@ def make_config(preset: str | FutureDDConfig = "cpu", variant: str = "futuredd",
     """A preset, then a variant, then explicit overrides."""
     if isinstance(preset, FutureDDConfig):
         base = preset
+    elif not isinstance(preset, str):
+        raise TypeError(f"config is a preset's name ({', '.join(sorted(PRESETS))}) or a FutureDDConfig, not "
+                        f"{type(preset).__name__}; pass overrides as keywords, e.g. FutureDD(..., horizon=32)")
     elif preset in PRESETS:
         base = FutureDDConfig(**PRESETS[preset])
     else:

@@ -87,7 +87,10 @@ def specs_from(args: argparse.Namespace) -> list[RunSpec]:
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.report_only:
-        print(render_results(args.out))
+        try:
+            print(render_results(args.out))
+        except FileNotFoundError as err:
+            raise SystemExit(f"benchmark.py: error: {err}") from None
         return 0
     try:
         specs = specs_from(args)  # a bad mask or config is a clear error here, before any run

@@ -80,6 +80,14 @@ def test_learn_refuses_a_step_count_that_is_no_count(total_steps):
     assert agent.num_timesteps == 0
 
 
+def test_a_config_that_is_no_preset_says_what_config_takes():
+    env = gym.make(D2)
+    with pytest.raises(TypeError, match=r"config is a preset's name .* pass overrides as keywords"):
+        FutureDD(env.observation_space, env.action_space, config={"horizon": 32})
+    with pytest.raises(ValueError, match="unknown preset 'gpu'"):
+        FutureDD(env.observation_space, env.action_space, config="gpu")
+
+
 @pytest.mark.parametrize("seed", [-1, 1.5, "3", True, None])
 def test_a_seed_that_is_no_seed_is_refused_by_name(seed):
     env = gym.make(D2)

@@ -131,3 +131,10 @@ def test_table_md_lists_which_runs_trained_on_each_fingerprint_of_a_mixed_row(tm
     table = (tmp_path / "table.md").read_text()
     assert "**Warning: runs of these rows trained on different data**" in table
     assert "- hopper-medium (D2): `aaaaaaaaaaaa` (DD seed 0); `bbbbbbbbbbbb` (DD seed 1, BC seed 0)\n" in table
+
+
+def test_report_only_of_a_folder_without_runs_names_it(tmp_path):
+    from scripts_module import load_script
+
+    with pytest.raises(SystemExit, match=f"no run results .* under {tmp_path / 'empty'}"):
+        load_script("scripts/benchmark.py").main(["--report-only", "--out", str(tmp_path / "empty")])
