@@ -92,10 +92,12 @@ def load_masked(dataset: str | minari.MinariDataset, mask: ObservationMask | str
     if isinstance(dataset, str):
         try:
             dataset = minari.load_dataset(dataset)
-        except FileNotFoundError:
-            if not dataset.startswith("pomdp/"):  # a hosted id: Minari's own message says how to download it
-                raise
+        except FileNotFoundError as err:
             where = os.environ.get("MINARI_DATASETS_PATH", "unset, so ~/.minari/datasets")
+            if not dataset.startswith("pomdp/"):  # a hosted id: Minari's advice (download=True) is not ours to take
+                raise FileNotFoundError(
+                    f"{dataset} is not among the local Minari datasets (MINARI_DATASETS_PATH: {where}): download "
+                    f"it first, minari.download_dataset({dataset!r}), where a network is; Minari: {err}") from None
             raise FileNotFoundError(  # ours are made here, not downloaded: Minari's advice to download would fail
                 f"{dataset} is not among the local Minari datasets (MINARI_DATASETS_PATH: {where}), and the pomdp/ "
                 f"datasets are not hosted: collect it with scripts/collect_datasets.py (or benchmark.py "

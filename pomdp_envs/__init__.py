@@ -59,7 +59,7 @@ def as_mask(mask: ObservationMask | str | None) -> ObservationMask | None:
     if mask is None or isinstance(mask, ObservationMask):
         return mask
     if isinstance(mask, str):
-        if "/" not in mask:  # "D2" alone names no task
+        if not mask.startswith("pomdp_envs/"):  # "D2" alone names no task; "pomdp/hopper/..." is a dataset
             raise ValueError(f"mask {mask!r} is not a pomdp_envs id: pass an id whose mask to use, such as "
                              f"'pomdp_envs/Hopper-D2-v0', or an ObservationMask")
         return get_mask(mask)

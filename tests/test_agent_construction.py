@@ -34,8 +34,9 @@ def test_from_dataset_takes_a_pomdp_envs_id_as_the_mask_and_refuses_one_of_anoth
     with pytest.raises(ValueError, match=rf"mask 'D2' of Walker2d .* is for {get_mask(walker).size}-dim "
                                          rf"observations, but dataset .* has observation space"):
         FutureDD.from_dataset(hopper_dataset, mask=walker, config="cpu", **TINY)
-    with pytest.raises(ValueError, match="mask 'D2' is not a pomdp_envs id: pass an id whose mask to use"):
-        FutureDD.from_dataset(hopper_dataset, mask="D2", config="cpu", **TINY)
+    for not_an_id in ("D2", "pomdp/hopper/medium-v1"):  # a preset alone, a dataset's id
+        with pytest.raises(ValueError, match=f"mask '{not_an_id}' is not a pomdp_envs id: pass an id whose mask"):
+            FutureDD.from_dataset(hopper_dataset, mask=not_an_id, config="cpu", **TINY)
 
 
 def test_a_mask_given_as_an_id_is_resolved_and_one_of_another_size_refused():

@@ -355,6 +355,9 @@ def test_load_masked_rejects_bad_input(root):
     with pytest.raises(FileNotFoundError, match=r"pomdp/ datasets are not hosted: collect it with "
                                                 r"scripts/collect_datasets.py"):
         load_masked("pomdp/hopper/nothing-v0")
+    with pytest.raises(FileNotFoundError,
+                       match=r"download it first, minari.download_dataset\('mujoco/hopper/nothing-v0'\)"):
+        load_masked("mujoco/hopper/nothing-v0")
 
 
 @pytest.mark.skipif(not HOSTED_ROOT or not (Path(HOSTED_ROOT) / "mujoco/hopper/medium-v0/data").exists(),
