@@ -134,8 +134,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    rows = comparisons(args.a, args.b, args.min_seeds, args.seeds, args.methods, args.any_steps)
-    table = markdown(rows, args.a, args.b)
+    try:
+        rows = comparisons(args.a, args.b, args.min_seeds, args.seeds, args.methods, args.any_steps)
+        table = markdown(rows, args.a, args.b)
+    except ValueError as err:  # nothing to compare, or a folder with two runs of a cell: a message, no traceback
+        raise SystemExit(f"compare_runs.py: error: {err}") from None
     print(table)
     if args.out is not None:
         with atomic_path(args.out) as tmp:

@@ -54,7 +54,7 @@ def test_too_few_common_seeds_leave_a_cell_out_and_nothing_left_is_an_error(tmp_
     assert compare.comparisons(a, b) == []  # one common seed
     [row] = compare.comparisons(a, b, min_seeds=1)
     assert row["p_b_above"] is None  # no test on one seed
-    with pytest.raises(ValueError, match="share no cell"):
+    with pytest.raises(SystemExit, match="compare_runs.py: error: .* share no cell"):
         compare.main([str(a), str(b)])
 
 
