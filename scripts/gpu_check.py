@@ -99,8 +99,8 @@ def main(argv=None) -> dict:
             resumed.learn(episodes, total_steps=agent.num_timesteps, progress_bar=False, checkpoint_dir=checkpoints,
                           resume=True)
             figures["resumed_at_step"] = resumed.num_timesteps
-            trained, restored = (dict(a.model.state_dict(), **{f"ema.{k}": v for k, v in a.ema.state_dict().items()})
-                                 for a in (agent, resumed))  # resume trained no step more: the checkpoint's weights
+            # resume trained no step more: it holds the checkpoint's weights (model and EMA, as save writes them)
+            trained, restored = agent._weights(), resumed._weights()
             figures["resumed_weights_match"] = trained.keys() == restored.keys() and all(
                 torch.equal(trained[k], restored[k]) for k in trained)
             agent.save(tmp / variant)
