@@ -24,7 +24,7 @@ from baselines.persistence import (
     save_training_state,
     saved_mask,
 )
-from futuredd_agent.agent import init_callback
+from futuredd_agent.agent import init_callback, step_count
 from futuredd_agent.checkpoint import check_same_mask, env_spaces_and_mask, read_json, refuse_overtrained
 from offline_data.loading import MaskedDataset, load_masked
 from offline_data.safe_io import recover
@@ -100,17 +100,18 @@ class OfflineAlgorithm:
         return cls(observation_space, action_space, mask=mask, **kwargs)
 
     # ---------------------------------------------------------------- learning
-    def learn(self, dataset, total_steps: int, callback=None, progress_bar: bool = True, mask=None,
+    def learn(self, dataset, total_steps: int | None = None, callback=None, progress_bar: bool = True, mask=None,
               log_interval: int = 1000, checkpoint_dir: str | Path | None = None, resume: bool = False,
-              checkpoint_every: int = 10_000):
+              checkpoint_every: int = 10_000, total_timesteps: int | None = None):
         """``total_steps`` gradient steps on ``dataset`` (see ``dataset_arrays``); the SB3
         logger dumps every ``log_interval`` steps and callbacks are called every step.
 
         With ``checkpoint_dir``, a training state is written there atomically every
         ``checkpoint_every`` steps and at the end; ``resume=True`` continues the call
         that wrote it (its ``total_steps`` counted from that call's start), exactly as
-        if it had not been cut off.
+        if it had not been cut off. SB3's name, ``total_timesteps=``, is taken for ``total_steps``.
         """
+        total_steps = step_count(total_steps, total_timesteps)
         if total_steps < 1 or checkpoint_every < 1:
             raise ValueError(f"total_steps and checkpoint_every must be positive; got {total_steps}, "
                              f"{checkpoint_every}")

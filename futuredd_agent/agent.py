@@ -213,9 +213,10 @@ class FutureDD:
         return already_masked, as_mask(getattr(dataset, "mask", None) if already_masked
                                        else (mask if mask is not None else self.mask))
 
-    def learn(self, dataset, total_steps: int, callback=None, progress_bar: bool = True, mask=None,
+    def learn(self, dataset, total_steps: int | None = None, callback=None, progress_bar: bool = True, mask=None,
               checkpoint_dir: str | Path | None = None, resume: bool = False, log_dir: str | Path | None = None,
-              log_formats: tuple[str, ...] = ("csv",), log_interval: int = 100) -> FutureDD:
+              log_formats: tuple[str, ...] = ("csv",), log_interval: int = 100,
+              total_timesteps: int | None = None) -> FutureDD:
         """Train until ``total_steps`` gradient steps in all (``resume`` continues the last checkpoint).
 
         Losses go to SB3's logger: to ``log_dir`` in ``log_formats`` (stdout, csv,
@@ -225,13 +226,15 @@ class FutureDD:
         training checkpoint is written there atomically every
         ``config.checkpoint_every`` steps and at the end. ``total_steps`` counts
         every step the agent has trained, as a checkpoint resumes it: to train 10k
-        more, ``learn(data, agent.num_timesteps + 10_000)``.
+        more, ``learn(data, agent.num_timesteps + 10_000)``. SB3's name,
+        ``total_timesteps=``, is taken for it.
 
         ``dataset``: a Minari id or ``MinariDataset`` (full-state observations,
         masked with ``mask``, by default the agent's own), the arrays of
         ``offline_data.loading.load_masked`` (already masked), or a list of
         full-state episode dicts.
         """
+        total_steps = step_count(total_steps, total_timesteps)
         if not isinstance(total_steps, (int, np.integer)) or isinstance(total_steps, bool) or total_steps < 0:
             raise ValueError(f"total_steps must be an int >= 0 (every step the agent has trained, counted as a "
                              f"checkpoint resumes it); got {total_steps!r}")
@@ -668,6 +671,19 @@ def episodes_fingerprint(episodes: Episodes) -> str:
     """The fingerprint of masked episodes (``offline_data.fingerprint``)."""
     return fingerprint([*episodes.observations, *episodes.actions, *episodes.rewards,
                         np.asarray(episodes.terminated, dtype=bool)])
+
+
+def step_count(total_steps, total_timesteps):
+    """``learn``'s step count under our name or SB3's (``total_timesteps``), so that an SB3 user's
+    ``learn(data, total_timesteps=n)`` trains n steps instead of failing on an unknown keyword."""
+    if total_timesteps is None:
+        if total_steps is None:
+            raise TypeError("learn needs the number of gradient steps: total_steps (or SB3's name, total_timesteps)")
+        return total_steps
+    if total_steps is not None and total_steps != total_timesteps:
+        raise TypeError(f"total_steps={total_steps!r} and total_timesteps={total_timesteps!r} name the same count; "
+                        f"give one")
+    return total_timesteps
 
 
 def init_callback(model, callback) -> BaseCallback:

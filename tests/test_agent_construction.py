@@ -81,6 +81,18 @@ def test_learn_refuses_a_step_count_that_is_no_count(total_steps):
     assert agent.num_timesteps == 0
 
 
+def test_learn_takes_sb3s_total_timesteps_for_its_step_count():
+    env = gym.make(D2)
+    agent = FutureDD(env.observation_space, env.action_space, mask=D2, **TINY)
+    agent.learn(tiny_episodes(), total_timesteps=2, progress_bar=False)  # as SB3's learn is called
+    assert agent.num_timesteps == 2
+    with pytest.raises(TypeError, match="total_steps=3 and total_timesteps=4 name the same count"):
+        agent.learn(tiny_episodes(), total_steps=3, total_timesteps=4, progress_bar=False)
+    with pytest.raises(TypeError, match=r"learn needs the number of gradient steps: total_steps \(or SB3's"):
+        agent.learn(tiny_episodes(), progress_bar=False)
+    assert agent.num_timesteps == 2
+
+
 def test_a_config_that_is_no_preset_says_what_config_takes():
     env = gym.make(D2)
     with pytest.raises(TypeError, match=r"config is a preset's name .* pass overrides as keywords"):

@@ -64,6 +64,16 @@ def test_bc_moves_the_actor_towards_the_data_actions(tiny_hopper):
     assert all(torch.equal(a, b) for a, b in zip(critic, bc.critic.parameters(), strict=True))
 
 
+def test_an_offline_baseline_takes_sb3s_total_timesteps(tiny_hopper):
+    data, env_id, _ = tiny_hopper
+    env = gym.make(env_id)
+    model = TD3BC(env.observation_space, env.action_space, batch_size=16, seed=0)
+    model.learn(data, total_timesteps=3, progress_bar=False)
+    assert model.num_timesteps == 3
+    with pytest.raises(TypeError, match="learn needs the number of gradient steps"):
+        model.learn(data, progress_bar=False)
+
+
 def test_td3bc_rejects_bad_alpha_and_data_of_the_wrong_width(tiny_hopper):
     data, env_id, _ = tiny_hopper
     env = gym.make(env_id)
