@@ -1,11 +1,10 @@
-"""Offline training for SB3 off-policy algorithms: the dataset goes into an SB3
-replay buffer once, and the algorithm's own ``train`` samples it; no env is
+"""Offline training for SB3 off-policy algorithms: the dataset goes into an SB3 replay buffer once, the shared
+offline loop (``rl_common.learner``) calls the algorithm's own ``train`` one gradient step at a time, and no env is
 stepped. ``OfflineAlgorithm`` is a mixin placed before the SB3 class.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -13,21 +12,18 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
-from tqdm.auto import tqdm
 
 from baselines.persistence import (
-    TRAINER_JSON,
-    load_training_state,
     load_weights,
     read_baseline,
+    restore_training_state,
     save_baseline,
-    save_training_state,
     saved_mask,
+    training_state,
 )
-from futuredd_agent.agent import init_callback, step_count
-from futuredd_agent.checkpoint import check_same_mask, env_spaces_and_mask, read_json, refuse_overtrained
 from offline_data.loading import MaskedDataset, load_masked
-from offline_data.safe_io import recover
+from rl_common.learner import OfflineLearner
+from rl_common.models import check_same_mask, env_spaces_and_mask
 
 #: std floor of observation normalization, as TD3+BC's code uses.
 OBS_STD_EPS = 1e-3
@@ -58,7 +54,7 @@ def replay_buffer_from(data: MaskedDataset, observation_space: gym.spaces.Box, a
     return buffer
 
 
-class OfflineAlgorithm:
+class OfflineAlgorithm(OfflineLearner):
     """Builds an SB3 off-policy algorithm from spaces, trains it from a dataset,
     normalizes observations in ``predict``, and saves like the FutureDD agent.
 
@@ -100,85 +96,54 @@ class OfflineAlgorithm:
         return cls(observation_space, action_space, mask=mask, **kwargs)
 
     # ---------------------------------------------------------------- learning
-    def learn(self, dataset, total_steps: int | None = None, callback=None, progress_bar: bool = True, mask=None,
-              log_interval: int = 1000, checkpoint_dir: str | Path | None = None, resume: bool = False,
-              checkpoint_every: int = 10_000, total_timesteps: int | None = None):
-        """``total_steps`` gradient steps on ``dataset`` (see ``dataset_arrays``); the SB3
-        logger dumps every ``log_interval`` steps and callbacks are called every step.
+    default_checkpoint_every = 10_000
+    default_log_interval = 1000
 
-        With ``checkpoint_dir``, a training state is written there atomically every
-        ``checkpoint_every`` steps and at the end; ``resume=True`` continues the call
-        that wrote it (its ``total_steps`` counted from that call's start), exactly as
-        if it had not been cut off. SB3's name, ``total_timesteps=``, is taken for ``total_steps``.
-        """
-        total_steps = step_count(total_steps, total_timesteps)
-        if total_steps < 1 or checkpoint_every < 1:
-            raise ValueError(f"total_steps and checkpoint_every must be positive; got {total_steps}, "
-                             f"{checkpoint_every}")
-        if resume and checkpoint_dir is None:
-            raise ValueError("resume=True needs the checkpoint_dir to resume from")
+    def _learning_data(self, dataset, mask) -> MaskedDataset:
+        """``dataset`` (see ``dataset_arrays``), masked with ``mask`` or the model's, checked against the model."""
         data = dataset_arrays(dataset, mask if mask is not None else self.mask)
         dims = (data.observations.shape[1], data.actions.shape[1])
         if dims != (self.observation_space.shape[0], self.action_space.shape[0]):
             raise ValueError(f"dataset gives observations of {dims[0]} dims and actions of {dims[1]}; the model "
                              f"expects {self.observation_space.shape[0]} and {self.action_space.shape[0]}")
         check_same_mask(self.mask, data.mask, "the model acts on observations masked", "the dataset")
+        return data
+
+    def _data_fingerprint(self, data: MaskedDataset) -> str:
+        return data.fingerprint()
+
+    def _resume_settings(self) -> dict[str, Any]:
+        return self._saved_kwargs()
+
+    def _setup_learning(self, data: MaskedDataset, resumed: bool) -> None:
         if self.mask is None:
             self.mask = data.mask
-        done = 0
-        if resume and (recover(checkpoint_dir) / TRAINER_JSON).exists():
-            done = self._resume(Path(checkpoint_dir), data, total_steps)
-        elif self.normalize_observations:
+        if self.normalize_observations and not resumed:
             self.obs_mean = data.observations.mean(axis=0)
             self.obs_std = data.observations.std(axis=0) + OBS_STD_EPS
         self.replay_buffer = replay_buffer_from(data, self.observation_space, self.action_space,
                                                 self.obs_mean, self.obs_std, self.device)
-        callback = init_callback(self, callback)
-        callback.on_training_start(locals(), globals())
-        bar = tqdm(total=total_steps, initial=done, desc=f"{type(self).__name__}.learn", unit="step",
-                   disable=not progress_bar)
-        for step in range(done + 1, total_steps + 1):
-            self._current_progress_remaining = 1.0 - step / total_steps
-            self.train(gradient_steps=1, batch_size=self.batch_size)
-            self.num_timesteps += 1
-            bar.update(1)
-            if checkpoint_dir is not None and step % checkpoint_every == 0:
-                self._save_training_state(Path(checkpoint_dir), step, data)
-            if not callback.on_step():
-                break
-            if step % log_interval == 0 or step == total_steps:
-                self.logger.record("time/gradient_steps", self.num_timesteps)
-                self.logger.dump(self.num_timesteps)
-        bar.close()
-        if checkpoint_dir is not None and done < total_steps and step % checkpoint_every:  # else just saved
-            self._save_training_state(Path(checkpoint_dir), step, data)
-        callback.on_training_end()
+
+    def _train_step(self) -> dict[str, float]:
+        self.train(gradient_steps=1, batch_size=self.batch_size)  # SB3's train records its losses itself
+        return {}
+
+    def _finish_learning(self, total: int) -> None:
         self.replay_buffer = None  # the dataset is not part of the model
-        return self
 
-    def _save_training_state(self, directory: Path, step: int, data: MaskedDataset) -> None:
-        save_training_state(self, directory, {
-            "step": step, "num_timesteps": int(self.num_timesteps), "n_updates": int(self._n_updates),
-            "kwargs": self._saved_kwargs(), "dataset_steps": int(data.num_steps),
-            "dataset": data.fingerprint(),
-            "obs_mean": self.obs_mean.tolist(), "obs_std": self.obs_std.tolist()})
+    def _training_state(self):
+        state, tensors = training_state(self)
+        return {**state, "n_updates": int(self._n_updates), "obs_mean": self.obs_mean.tolist(),
+                "obs_std": self.obs_std.tolist()}, tensors
 
-    def _resume(self, directory: Path, data: MaskedDataset, total_steps: int) -> int:
-        """Load the training state in ``directory``; returns the steps its ``learn`` call had done."""
-        kwargs = json.loads(json.dumps(self._saved_kwargs()))  # as JSON gives it back (tuples as lists)
-        saved = read_json(directory / TRAINER_JSON)
-        if saved.get("kwargs") != kwargs:
-            raise ValueError(f"the training state in {directory} was made with {saved.get('kwargs')}; this run "
-                             f"has {kwargs}: use another checkpoint_dir")
-        if saved.get("dataset") != data.fingerprint():
-            raise ValueError(f"the training state in {directory} was made on another dataset (fingerprint "
-                             f"{saved.get('dataset')}, {saved.get('dataset_steps')} steps; this one's is "
-                             f"{data.fingerprint()}, {data.num_steps} steps): use another checkpoint_dir")
-        refuse_overtrained(directory, saved.get("step", 0), total_steps)
-        progress = load_training_state(self, directory)
-        self.num_timesteps, self._n_updates = progress["num_timesteps"], progress["n_updates"]
-        self.obs_mean, self.obs_std = np.asarray(progress["obs_mean"]), np.asarray(progress["obs_std"])
-        return progress["step"]
+    def _restore_training_state(self, state, tensors):
+        obs_mean, obs_std, n_updates = np.asarray(state["obs_mean"]), np.asarray(state["obs_std"]), state["n_updates"]
+
+        def restore() -> None:
+            restore_training_state(self, state, tensors)
+            self._n_updates, self.obs_mean, self.obs_std = int(n_updates), obs_mean, obs_std
+
+        return restore
 
     # ---------------------------------------------------------------- acting
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):

@@ -14,24 +14,24 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from futuredd_agent.checkpoint import (
-    BASELINE_JSON,
+from offline_data.safe_io import atomic_path
+from offline_data.torch_state import restore_sb3_state, sb3_state
+from rl_common.models import (
     WEIGHTS,
     box_from_dict,
     box_to_dict,
     check_env_mask,
     load_state_strict,
     open_saved,
-    read_json,
     read_tensors,
+    register_saved_kind,
     same_box,
     versions,
     write_tensors,
 )
-from offline_data.safe_io import atomic_path
-from offline_data.torch_state import restore_sb3_state, sb3_state
 
-TRAINER_TENSORS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
+BASELINE_JSON = "baseline.json"
+register_saved_kind(BASELINE_JSON, "a baseline")
 FORMAT_VERSION = 1
 
 
@@ -44,13 +44,19 @@ def save_baseline(model, path: str | Path, extra: dict[str, Any]) -> None:
         "num_timesteps": int(model.num_timesteps),
         "observation_space": box_to_dict(model.observation_space),
         "action_space": box_to_dict(model.action_space),
-        "versions": versions(),
+        "versions": versions(_package_version()),
         **extra,
     }
     with atomic_path(path) as tmp:
         tmp.mkdir()
         write_tensors(tmp / WEIGHTS, model.policy.state_dict())
         (tmp / BASELINE_JSON).write_text(json.dumps(meta, indent=2))
+
+
+def _package_version() -> str:
+    from futuredd_agent import __version__
+
+    return __version__
 
 
 def read_baseline(path: str | Path, expected_class: str | None = None,
@@ -86,31 +92,20 @@ def load_weights(model, path: str | Path) -> None:
     model.policy.set_training_mode(False)
 
 
-def save_training_state(model, directory: str | Path, progress: dict[str, Any]) -> None:
-    """Weights, optimizer states, SB3's variables and both RNGs (SB3's buffer samples with numpy's
-    global one), written atomically: training resumed from them continues exactly."""
+def training_state(model) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Weights, optimizer states, SB3's variables and both RNGs (SB3's buffer samples with numpy's global one):
+    training resumed from them continues exactly."""
     structure, tensors = sb3_state(model)
     tensors["torch_rng"] = torch.get_rng_state()
     kind, keys, pos, has_gauss, cached = np.random.get_state()
-    meta = {"format_version": FORMAT_VERSION, "class": type(model).__name__, "state": structure,
-            "numpy_rng": [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)], **progress}
-    with atomic_path(directory) as tmp:
-        tmp.mkdir()
-        write_tensors(tmp / TRAINER_TENSORS, tensors)
-        (tmp / TRAINER_JSON).write_text(json.dumps(meta))
+    return {"sb3": structure, "numpy_rng": [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)]}, tensors
 
 
-def load_training_state(model, directory: str | Path) -> dict[str, Any]:
-    """Restore what :func:`save_training_state` wrote into ``model``; returns its ``progress`` fields."""
-    directory = Path(directory)
-    meta = read_json(directory / TRAINER_JSON)
-    if meta.get("format_version") != FORMAT_VERSION or meta.get("class") != type(model).__name__:
-        raise ValueError(f"{directory} holds a training state of {meta.get('class')} (format "
-                         f"{meta.get('format_version')}); expected {type(model).__name__} (format {FORMAT_VERSION})")
-    tensors = read_tensors(directory / TRAINER_TENSORS)
+def restore_training_state(model, state: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
+    """Inverse of :func:`training_state`."""
+    tensors = dict(tensors)
     torch_rng = tensors.pop("torch_rng")
-    restore_sb3_state(model, meta["state"], tensors)
+    restore_sb3_state(model, state["sb3"], tensors)
     torch.set_rng_state(torch_rng)
-    kind, keys, pos, has_gauss, cached = meta["numpy_rng"]
+    kind, keys, pos, has_gauss, cached = state["numpy_rng"]
     np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
-    return {k: v for k, v in meta.items() if k not in ("format_version", "class", "state", "numpy_rng")}

@@ -19,8 +19,8 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from futuredd_agent.checkpoint import check_same_mask, env_mask
 from offline_data.references import reference_scores
+from rl_common.models import check_same_mask, env_mask
 
 #: ``progress(done_episodes, n_episodes)``, called as episodes end.
 ProgressFn = Callable[[int, int], None]

@@ -24,12 +24,22 @@ class Method:
     build: Callable[..., Any]  # (observation_space, action_space, env_id, seed, mask) -> model with learn/predict
 
 
+def futuredd_class(overrides: dict[str, Any]):
+    """``FutureDD``, or ``StudyFutureDD`` where the overrides name a study mechanism's field."""
+    from futuredd_agent import FutureDD
+    from futuredd_agent.config import STUDY_DEFAULTS
+
+    if any(name in STUDY_DEFAULTS for name in overrides):
+        from futuredd_agent.experimental import StudyFutureDD
+
+        return StudyFutureDD
+    return FutureDD
+
+
 def _futuredd(variant: str):
     def build(observation_space, action_space, env_id, seed, mask, preset="cpu", **overrides):
-        from futuredd_agent import FutureDD
-
-        return FutureDD(observation_space, action_space, config=preset, variant=variant, seed=seed, mask=mask,
-                        **overrides)
+        return futuredd_class(overrides)(observation_space, action_space, config=preset, variant=variant, seed=seed,
+                                         mask=mask, **overrides)
 
     return build
 

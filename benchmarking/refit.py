@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarking.runs import DIFFUSION_METHODS, RunSpec, finished, run_record
-from futuredd_agent.config import PRIOR_FIELDS, FutureDDConfig
+from futuredd_agent.experimental import PRIOR_FIELDS, StudyConfig
 
 
 def refit_spec(spec: RunSpec, steps: int, overrides: dict[str, Any]) -> RunSpec:
@@ -43,10 +43,10 @@ def refit_run(record: dict[str, Any], results_dir: str | Path, steps: int, overr
 
     from benchmarking.harness import evaluate
     from benchmarking.methods import model_config
-    from futuredd_agent import FutureDD
-    from futuredd_agent.checkpoint import read_json
+    from futuredd_agent.experimental import StudyFutureDD
     from offline_data.minari_write import minari_root
     from offline_data.safe_io import write_json
+    from rl_common.models import read_json
 
     spec = RunSpec(**record["spec"])
     if spec.method not in DIFFUSION_METHODS:
@@ -58,8 +58,8 @@ def refit_run(record: dict[str, Any], results_dir: str | Path, steps: int, overr
         raise FileNotFoundError(f"{spec.run_id} kept no agent (model_dir {record.get('model_dir')!r}): rerun it "
                                 f"with --save-agents to refit its prior")
     torch.set_num_threads(torch_threads)
-    agent = FutureDD.load(record["model_dir"])
-    recorded = {**FutureDDConfig().to_dict(), **record["config"]}  # a field newer than the run had its default
+    agent = StudyFutureDD.load(record["model_dir"])
+    recorded = {**StudyConfig().to_dict(), **record["config"]}  # a field newer than the run had its default
     differ = sorted(name for name, value in model_config(agent).items() if recorded.get(name) != value)
     if differ:
         raise ValueError(f"the agent in {record['model_dir']} is not the one {spec.run_id} recorded (its config "

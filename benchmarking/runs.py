@@ -25,7 +25,7 @@ from typing import Any
 
 from filelock import FileLock
 
-from benchmarking.methods import DIFFUSION_METHODS, check_method
+from benchmarking.methods import DIFFUSION_METHODS, check_method, futuredd_class
 from futuredd_agent.config import FutureDDConfig, make_config, parse_overrides
 from offline_data.safe_io import write_json
 from pomdp_envs.masks import PRESETS
@@ -74,7 +74,7 @@ class RunSpec:
         if self.config and self.method not in DIFFUSION_METHODS:
             raise ValueError(f"config overrides are for {', '.join(DIFFUSION_METHODS)}, not {self.method}")
         if self.method in DIFFUSION_METHODS:
-            make_config(self.preset, self.method, **self.overrides())  # an unknown key or a bad value raises now
+            self.diffusion_config()  # an unknown key or a bad value raises now
         if self.dataset_version < 0 or (not offline and self.dataset_version):
             raise ValueError(f"dataset_version is a dataset's version, 0 or more, and 0 for online methods; "
                              f"got {self.dataset_version}")
@@ -121,6 +121,12 @@ class RunSpec:
         """The task and dataset, e.g. ``hopper-medium``, ``hopper-medium-v1`` past version 0."""
         return f"{self.task.lower()}-{self.kind}" + (f"-v{self.dataset_version}" if self.dataset_version else "")
 
+    def diffusion_config(self) -> FutureDDConfig:
+        """A diffusion run's config: its preset, variant and overrides (a study mechanism's in ``StudyConfig``)."""
+        overrides = self.overrides()
+        return make_config(self.preset, self.method, config_class=futuredd_class(overrides).config_class,
+                           **overrides)
+
     def overrides(self) -> dict[str, Any]:
         """``config`` as keyword arguments of FutureDD."""
         return parse_overrides(self.config)
@@ -156,7 +162,7 @@ def _path_safe(mask: str) -> str:
 
 def finished(spec: RunSpec, results_dir: str | Path) -> bool:
     """Whether ``spec`` has a result; a result of another configuration under its name is an error."""
-    from futuredd_agent.checkpoint import read_json
+    from rl_common.models import read_json
 
     path = spec.result_path(results_dir)
     if not path.exists():
@@ -180,8 +186,9 @@ def preset_drift(spec: RunSpec, saved_config: dict[str, Any] | None) -> list[tup
     what its preset and overrides give today: a preset that changed since the run is not the same spec."""
     if spec.method not in DIFFUSION_METHODS or not isinstance(saved_config, dict):
         return []
-    defaults = FutureDDConfig().to_dict()  # a result written before a field existed had its default
-    now = make_config(spec.preset, spec.method, **spec.overrides()).to_dict()
+    now = spec.diffusion_config()
+    defaults = type(now)().to_dict()  # a result written before a field existed had its default
+    now = now.to_dict()
     return [(name, saved_config.get(name, defaults[name]), value) for name, value in now.items()
             if saved_config.get(name, defaults[name]) != value]
 

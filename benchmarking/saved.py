@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from baselines.persistence import BASELINE_JSON
-from futuredd_agent.checkpoint import AGENT_JSON, read_json
+from futuredd_agent.persistence import AGENT_JSON
+from rl_common.models import read_json
 
 
 def _meta(path: Path) -> tuple[str, dict[str, Any]]:
@@ -31,16 +32,28 @@ def _meta(path: Path) -> tuple[str, dict[str, Any]]:
 def load_model(path: str | Path, env=None, device: str = "cpu"):
     """The FutureDD agent or baseline saved at ``path``; with ``env``, its spaces and mask are checked."""
     import baselines
-    from futuredd_agent import FutureDD
 
     path = Path(path)
     kind, meta = _meta(path)
     if kind == "futuredd":
-        return FutureDD.load(path, device=device, env=env)
+        return futuredd_class(meta).load(path, device=device, env=env)
     cls = getattr(baselines, str(meta.get("class")), None)
     if cls is None:
         raise ValueError(f"{path / BASELINE_JSON} holds a {meta.get('class')!r}; known: {', '.join(baselines.__all__)}")
     return cls.load(path, device=device, env=env)
+
+
+def futuredd_class(meta: dict[str, Any]):
+    """``FutureDD``, or ``StudyFutureDD`` for an agent whose config turns a study mechanism on."""
+    from futuredd_agent import FutureDD
+    from futuredd_agent.config import STUDY_DEFAULTS
+
+    config = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+    if any(name in config and config[name] != value for name, value in STUDY_DEFAULTS.items()):
+        from futuredd_agent.experimental import StudyFutureDD
+
+        return StudyFutureDD
+    return FutureDD
 
 
 def trained_env(path: str | Path) -> tuple[str, dict[str, Any]]:

@@ -1,7 +1,8 @@
 """FutureDD's configuration, its presets and its variants: one source of truth.
 
-Decision Diffuser and FutureDD w/oR are not separate classes: they are
-``FutureDDConfig`` values (``VARIANTS``) of the one model.
+Decision Diffuser and FutureDD w/oR are not separate classes: they are ``FutureDDConfig`` values (``VARIANTS``)
+of the one model. Study mechanisms that did not win live in ``futuredd_agent.experimental`` with a config class
+of their own (``StudyConfig``), never as fields here.
 """
 
 from __future__ import annotations
@@ -11,12 +12,14 @@ import math
 import numbers
 import re
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 SAMPLERS = ("ddpm", "ddim", "warm")
 START_PADDINGS = ("none", "first")
+PLAN_LATENTS = ("mean", "sample")
 OBS_NORMALIZATIONS = ("limits", "cdf")  # futuredd_agent.data.OBS_NORMALIZERS holds their classes
+PRIOR_CONDITIONS = ("obs_return", "obs")
 
 
 @dataclass(frozen=True)
@@ -24,118 +27,80 @@ class FutureDDConfig:
     # Window: H rows, the first ``history`` of them in-painted (the current step is row history-1).
     horizon: int = 16
     history: int = 4
-    # Beyond the paper (off in its preset). An episode's first history-1 steps have a shorter past. "none": they plan
-    # with the short history in-painted at rows 0..t and the rows after it denoised, rows that training (whose windows
-    # all start inside an episode) never denoises. "first": the past before the episode is its first row, repeated,
-    # in training windows (which may then start before the episode) and in planning: the current step is always row
-    # history-1.
+    # How an episode's first history-1 steps, which have a shorter past, are planned. "none": the short history is
+    # in-painted at rows 0..t. "first": the past before the episode is its first row, repeated, in training windows
+    # and in planning alike, so that the current step is always row history-1 (not in the paper).
     start_padding: str = "none"
-    # Future encoder q(z_t | o, a over t+future_offset .. t+future_offset+future_length-1).
-    latent_dim: int = 8  # 0 = Decision Diffuser: no encoder, no prior
-    future_offset: int = 1
+    # Future encoder q(z_t | o, a over t+1 .. t+future_length); latent_dim 0 is Decision Diffuser.
+    latent_dim: int = 8
     future_length: int = 8
-    prior_condition: str = "obs_return"  # or "obs" (FutureDD w/oR)
+    prior_condition: str = "obs_return"  # p(z | o, R); "obs": p(z | o), FutureDD w/oR
     encoder_embed: int = 32
     encoder_layers: int = 1
     encoder_heads: int = 2
     encoder_dropout: float = 0.0  # PDT uses 0.1; on the CPU dropout costs a fifth of a step
-    encoder_token_mlp: bool = True  # an MLP on the stream's tokens in every layer but the last (FutureEncoder)
     prior_hidden: int = 128
-    log_std_min: float = -10.0
-    log_std_max: float = 2.0
-    beta: float = 0.1  # weight of KL(q || N(0, I))
-    detach_latent: bool = False  # stop L_diff and L_inv gradients at z
-    # Beyond the paper: each is off in the paper preset (docs/studies.md, "The latent study").
-    # "obs": only the observation channels of history rows are in-painted; their z channels are noised and denoised
-    # with the plan, so planning infers z from the observed history and never asks the prior for it.
-    latent_inpaint: str = "full"
-    # With latent_inpaint="full": the share of training windows whose in-painted history z (and so the inverse
-    # dynamics' z on those rows) is the prior's mean, as planning in-paints it, instead of an encoder sample.
-    prior_history_prob: float = 0.0
-    free_bits: float = 0.0  # nats per latent dim: KL(q || N(0, I)) below it is not penalized (against collapse)
-    prior_layers: int = 1  # hidden layers of the prior's MLP (the paper's: 1)
-    # k > 0: the prior also reads the k observations before o_t, p(z | o_{t-k..t}, R). The encoder's z holds what
-    # the future says of the state; under a mask o_t alone cannot (velocities), its recent past can. Needs
-    # start_padding="first", so that planning's past is always k rows (the episode's first, repeated, before it).
-    prior_history: int = 0
-    # n > 0: when training ends, a fresh prior is fitted for n steps on the frozen planning (EMA) encoder's q
-    # (as TAP and LDCQ fit theirs on a trained encoder), replacing the jointly trained one, which chased a moving q.
-    prior_refit_steps: int = 0
-    # How planning gets z_t from the prior. "mean": its mean when predict is deterministic (the team's design
-    # notes), a sample otherwise. "sample": always a sample, from the episode's seeded noise stream, as the paper's
-    # text has it ("the prior future sampled from the prior model") and as training in-paints samples of q: with a
-    # broad q, the mean (a zero vector when q is N(0, I)) is a history z the denoiser never saw.
+    beta: float = 0.1  # weight of KL(q || N(0, I)) in L_future
+    # How planning draws z_t from the prior: "mean" when predict is deterministic, else a sample; "sample": always a
+    # sample, as training in-paints samples of q (with a broad q the mean is a z the denoiser never saw).
     plan_latent: str = "mean"
-    # Sample and select (PDT, Dichotomy of Control): N prior samples of z_t, the best by a return head g(o, z).
-    select_samples: int = 0
-    value_hidden: int = 128
-    # None: L_diff is one mean over every denoised entry, o's and z's alike (the paper's). A float w: the mean over
-    # the observation entries plus w times the mean over the z entries, so that z's larger errors do not take the
-    # shared U-Net's gradient from the observations that the actions are read from.
-    latent_loss_weight: float | None = None
-    # How observations map onto the diffusion's [-1, 1]. "limits": each dim's data [min, max] (Diffuser's; the
-    # default, so that a config saved before the field existed keeps its meaning). "cdf": each dim's empirical CDF
-    # (Decision Diffuser's released code; both presets'), which a rare tail such as a flipped HalfCheetah's root
-    # angle cannot squeeze the common values by (docs/studies.md, "The observation normalizer").
+    # How observations map onto the diffusion's [-1, 1]: each dim's data range ("limits", Diffuser's), or its
+    # empirical CDF ("cdf", Decision Diffuser's released code), which a rare tail cannot squeeze the common values by.
     obs_normalization: str = "limits"
-    # Diffusion over s = (o, z), temporal U-Net with classifier-free return guidance.
+    # Diffusion over s = (o, z): a temporal U-Net with classifier-free return guidance.
     diffusion_steps: int = 20
     unet_dim: int = 32
     unet_mults: tuple[int, ...] = (1, 2, 4)
-    # Beyond the paper (off in its preset): the U-Net's up path also takes the first stage's full-resolution
-    # features, which Diffuser's drops (TemporalUnet), so that a narrow U-Net need not carry eps through its bottleneck.
+    # The U-Net's up path also takes the first stage's full-resolution features (Diffuser's drops them), so that a
+    # narrow U-Net need not carry eps through its bottleneck (not in the paper).
     unet_full_skip: bool = False
     condition_dropout: float = 0.25
     guidance_weight: float = 1.2
-    # In units of returns_scale. None: the highest return-to-go in the training data (set by learn). Decision
-    # Diffuser's 0.9 suits D4RL hopper data at returns_scale 400; far above a dataset's best, planning fails.
+    # In units of returns_scale. None: the highest return-to-go in the training data (set by learn).
     target_return: float | None = None
     temperature: float = 0.5  # alpha: scales the std of x_K and of every step's noise
-    clip_denoised: bool = True  # clip predicted x_0: observations to the normalizer's [-1, 1], z to +-latent_clip
-    latent_clip: float = 3.0  # z is KL-regularized towards N(0, I); unclipped, DDPM's last steps blow it up
-    sampler: str = "ddpm"  # or "ddim", or "warm": the previous plan shifted, re-noised to step k, denoised in k
-    ddim_steps: int = 10
-    warm_steps: int = 3  # k of sampler="warm"
-    warm_first: str = "ddim"  # how a warm sampler plans an episode's first step ("ddim" or "ddpm")
-    # Returns: discounted return-to-go from each step, divided by returns_scale.
+    # "ddpm", "ddim", or "warm" (the previous plan shifted, re-noised and denoised); sampling_steps None is the
+    # sampler's default (``futuredd_agent.samplers.DEFAULT_STEPS``).
+    sampler: str = "ddpm"
+    sampling_steps: int | None = None
+    # Returns: discounted return-to-go from each step, with DD's termination penalty, divided by returns_scale.
     discount: float = 0.99
     returns_scale: float = 400.0
     termination_penalty: float = -100.0
-    # Inverse dynamics f(s_t, s_{t+1}).
-    inverse_hidden: int = 256
-    # Beyond the paper (off in its preset). False: f sees the observations only, f(o_t, o_{t+1}), so it cannot read
-    # the action off an encoder z that planning will not have (the encoder's future holds a_{t+1}).
-    inverse_latent: bool = True
-    # k > 0: f also sees the k observations before o_t (zeros and a flag where the window or episode has none),
-    # f(o_{t-k..t}, o_{t+1}): what a POMDP's inverse dynamics lacks in two observations. Needs k < history.
-    inverse_history: int = 0
-    # Losses: L_future + lambda_diff * L_diff + lambda_inv * L_inv.
+    inverse_hidden: int = 256  # inverse dynamics a_t = f(s_t, s_{t+1})
+    # L = L_future + lambda_diff * L_diff + lambda_inv * L_inv.
     lambda_diff: float = 1.0
     lambda_inv: float = 1.0
-    # Optimization.
     batch_size: int = 64
     learning_rate: float = 2e-4
-    grad_clip: float = 1.0
-    # EMA of the weights, which planning uses. Every step from step 200: a time constant of 200 steps, which suits
-    # runs of a few thousand steps (DD's every-10-from-2000, kept by the paper preset, would lag them by 2000 steps).
+    # EMA of the weights, which planning uses: from step ema_start, every ema_every steps.
     ema_decay: float = 0.995
     ema_every: int = 1
     ema_start: int = 200
-    checkpoint_every: int = 1000
 
     def __post_init__(self):
         self._check_types()
+        problems = self.problems()
+        if problems:
+            raise ValueError("invalid FutureDD config: " + "; ".join(problems))
+
+    def problems(self) -> list[str]:
+        """What is wrong with the values, each in words; a subclass adds its own."""
         problems = []
         floats = {f.name: getattr(self, f.name) for f in fields(self) if f.type.startswith("float")}
         not_finite = [name for name, value in floats.items() if value is not None and not math.isfinite(value)]
         if not_finite:
             problems.append(f"need finite numbers: {', '.join(not_finite)}")
-        if self.plan_latent not in ("mean", "sample"):
-            problems.append(f"plan_latent must be 'mean' or 'sample', not {self.plan_latent!r}")
-        if self.obs_normalization not in OBS_NORMALIZATIONS:
-            problems.append(f"obs_normalization must be one of {OBS_NORMALIZATIONS}, not {self.obs_normalization!r}")
-        if self.start_padding not in START_PADDINGS:
-            problems.append(f"start_padding must be one of {START_PADDINGS}, not {self.start_padding!r}")
+        for name, allowed in (("plan_latent", PLAN_LATENTS), ("obs_normalization", OBS_NORMALIZATIONS),
+                              ("start_padding", START_PADDINGS), ("prior_condition", PRIOR_CONDITIONS),
+                              ("sampler", SAMPLERS)):
+            if getattr(self, name) not in allowed:
+                problems.append(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")
+        problems += self._shape_problems() + self._range_problems()
+        return problems
+
+    def _shape_problems(self) -> list[str]:
+        problems = []
         if self.horizon < 2 or not 1 <= self.history < self.horizon:
             problems.append(f"need 1 <= history < horizon (history={self.history}, horizon={self.horizon})")
         if self.horizon % 2 ** (len(self.unet_mults) - 1):
@@ -143,63 +108,34 @@ class FutureDDConfig:
                             f"= {2 ** (len(self.unet_mults) - 1)} for the U-Net's down-sampling")
         if self.unet_dim % 8:
             problems.append(f"unet_dim {self.unet_dim} must be a multiple of 8 (GroupNorm(8))")
-        if self.latent_dim < 0 or self.future_offset < 1 or self.future_length < 1:
-            problems.append("need latent_dim >= 0, future_offset >= 1, future_length >= 1")
-        if self.prior_condition not in ("obs_return", "obs"):
-            problems.append(f"prior_condition must be 'obs_return' or 'obs', not {self.prior_condition!r}")
-        if self.sampler not in SAMPLERS:
-            problems.append(f"sampler must be one of {SAMPLERS}, not {self.sampler!r}")
-        if self.warm_first not in ("ddpm", "ddim"):
-            problems.append(f"warm_first must be 'ddpm' or 'ddim', not {self.warm_first!r}")
-        for name in ("ddim_steps", "warm_steps"):
-            if not 1 <= getattr(self, name) <= self.diffusion_steps:
-                problems.append(f"need 1 <= {name} <= diffusion_steps ({self.diffusion_steps})")
-        if self.latent_inpaint not in ("full", "obs"):
-            problems.append(f"latent_inpaint must be 'full' or 'obs', not {self.latent_inpaint!r}")
-        if not 0.0 <= self.prior_history_prob <= 1.0:
-            problems.append(f"prior_history_prob must be in [0, 1], not {self.prior_history_prob}")
-        if self.latent_loss_weight is not None and self.latent_loss_weight < 0:
-            problems.append(f"latent_loss_weight must be None or >= 0, not {self.latent_loss_weight}")
-        if self.free_bits < 0 or self.prior_layers < 1 or self.select_samples < 0:
-            problems.append("need free_bits >= 0, prior_layers >= 1 and select_samples >= 0")
-        if self.uses_latent and self.latent_inpaint == "obs" and (self.select_samples or self.prior_history_prob):
-            problems.append("select_samples and prior_history_prob act on in-painted z: they need "
-                            "latent_inpaint='full'")
-        if not 0 <= self.prior_history <= self.history or self.prior_refit_steps < 0:
-            problems.append(f"need 0 <= prior_history <= history ({self.history}; planning keeps that many past "
-                            f"observations) and prior_refit_steps >= 0; got {self.prior_history}, "
-                            f"{self.prior_refit_steps}")
-        if self.prior_history and self.start_padding != "first":
-            problems.append("prior_history needs start_padding='first': with 'none' an episode's first steps "
-                            "have fewer past observations than the prior reads")
-        if not 0 <= self.inverse_history < self.history:
-            problems.append(f"need 0 <= inverse_history < history ({self.history}): planning knows only the "
-                            f"history rows' past; got {self.inverse_history}")
-        if not 0.0 <= self.condition_dropout < 1.0:
-            problems.append(f"condition_dropout must be in [0, 1), not {self.condition_dropout}")
+        if self.latent_dim < 0 or self.future_length < 1:
+            problems.append("need latent_dim >= 0 and future_length >= 1")
         sizes = ("diffusion_steps", "unet_dim", "encoder_embed", "encoder_heads", "encoder_layers", "prior_hidden",
-                 "value_hidden", "inverse_hidden", "batch_size", "ema_every", "checkpoint_every")
+                 "inverse_hidden", "batch_size", "ema_every")
         small = [f"{name}={getattr(self, name)}" for name in sizes if getattr(self, name) < 1]
         if small or self.diffusion_steps < 2:
             problems.append(f"need diffusion_steps >= 2 and every size and interval >= 1; got {', '.join(small) or ''}"
                             f"{'' if self.diffusion_steps >= 2 else f' diffusion_steps={self.diffusion_steps}'}")
         elif self.encoder_embed % self.encoder_heads:
             problems.append(f"encoder_embed {self.encoder_embed} must be divisible by encoder_heads")
-        positive = ("learning_rate", "returns_scale", "grad_clip", "latent_clip")
+        if self.sampling_steps is not None and not 1 <= self.sampling_steps <= self.diffusion_steps:
+            problems.append(f"need 1 <= sampling_steps <= diffusion_steps ({self.diffusion_steps}) or None")
+        elif self.sampler == "ddpm" and self.sampling_steps not in (None, self.diffusion_steps):
+            problems.append(f"DDPM samples all {self.diffusion_steps} steps; use sampler 'ddim' or 'warm' for "
+                            f"{self.sampling_steps}")
+        return problems
+
+    def _range_problems(self) -> list[str]:
+        bad = []
+        if not 0.0 <= self.condition_dropout < 1.0:
+            bad.append("0 <= condition_dropout < 1")
+        positive = ("learning_rate", "returns_scale")
         at_least_zero = ("beta", "guidance_weight", "temperature", "lambda_diff", "lambda_inv", "ema_start")
-        bad = [f"{name} > 0" for name in positive if not getattr(self, name) > 0]
+        bad += [f"{name} > 0" for name in positive if not getattr(self, name) > 0]
         bad += [f"{name} >= 0" for name in at_least_zero if not getattr(self, name) >= 0]
         if not 0 <= self.ema_decay <= 1 or not 0 < self.discount <= 1 or not 0 <= self.encoder_dropout < 1:
             bad.append("0 <= ema_decay <= 1, 0 < discount <= 1 and 0 <= encoder_dropout < 1")
-        if not self.log_std_min < self.log_std_max:
-            bad.append("log_std_min < log_std_max")
-        if bad:
-            problems.append("need " + ", ".join(bad))
-        if self.prior_refit_steps and not self.uses_latent:
-            problems.append("prior_refit_steps refits a prior, which a config without a latent (latent_dim=0, DD) "
-                            "does not have")
-        if problems:
-            raise ValueError("invalid FutureDD config: " + "; ".join(problems))
+        return ["need " + ", ".join(bad)] if bad else []
 
     def _check_types(self) -> None:
         """Each field of its annotated kind (an int is no bool; ``unet_mults`` a tuple of positive ints, a list
@@ -225,14 +161,6 @@ class FutureDDConfig:
     def uses_latent(self) -> bool:
         return self.latent_dim > 0
 
-    @property
-    def inpaints_latent(self) -> bool:
-        """Whether history rows' z is in-painted (and so must come from the prior when planning)."""
-        return self.uses_latent and self.latent_inpaint == "full"
-
-    def sampling_steps_of(self, sampler: str) -> int:
-        return {"ddpm": self.diffusion_steps, "ddim": self.ddim_steps, "warm": self.warm_steps}[sampler]
-
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
         data["unet_mults"] = list(self.unet_mults)
@@ -240,11 +168,11 @@ class FutureDDConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FutureDDConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown FutureDD config keys {sorted(unknown)}")
+        """A saved config; fields this class no longer has are dropped where they hold the one value every saved
+        agent of the core has (``RETIRED_FIELDS``), and are an error that says where they went otherwise."""
         data = dict(data)
+        for name in sorted(set(data) - {f.name for f in fields(cls)}):
+            data.pop(name) if _retired_at_default(name, data[name]) else _refuse_field(name, data[name])
         if "unet_mults" in data:
             data["unet_mults"] = tuple(data["unet_mults"])
         return cls(**data)
@@ -263,8 +191,50 @@ def _is_kind(value: Any, kind: str) -> bool:
     return isinstance(value, str) if kind == "str" else True
 
 
-#: The fields that only the prior reads: ``FutureDD.refit_prior`` may fit a trained agent's prior under other values.
-PRIOR_FIELDS = ("prior_condition", "prior_hidden", "prior_layers", "prior_history", "prior_refit_steps")
+#: Constants of the model that no preset changes (once config fields).
+LOG_STD_RANGE = (-10.0, 2.0)  # the Gaussian heads' log-std clamp
+FUTURE_OFFSET = 1  # q(z_t) reads the future from step t+1
+LATENT_CLIP = 3.0  # predicted z_0 is clipped to +-3: z is KL-regularized towards N(0, I)
+GRAD_CLIP = 1.0  # the gradient's global norm is clipped to 1
+
+#: The study mechanisms of ``futuredd_agent.experimental.StudyConfig``, each at the value that turns it off: a
+#: saved config that holds them at these values is a core config.
+STUDY_DEFAULTS: dict[str, Any] = {
+    "encoder_token_mlp": True, "detach_latent": False, "latent_inpaint": "full", "prior_history_prob": 0.0,
+    "free_bits": 0.0, "prior_layers": 1, "prior_history": 0, "prior_refit_steps": 0, "select_samples": 0,
+    "value_hidden": 128, "latent_loss_weight": None, "inverse_latent": True, "inverse_history": 0,
+}
+_ANY = object()
+#: Retired fields of saved configs other than the study's: the value under which they load (_ANY: any value;
+#: the sampler's step counts and the checkpoint interval are no part of the model) and where they went.
+RETIRED_FIELDS: dict[str, tuple[Any, str]] = {
+    "log_std_min": (LOG_STD_RANGE[0], "the constant LOG_STD_RANGE"),
+    "log_std_max": (LOG_STD_RANGE[1], "the constant LOG_STD_RANGE"),
+    "future_offset": (FUTURE_OFFSET, "the constant FUTURE_OFFSET"),
+    "latent_clip": (LATENT_CLIP, "the constant LATENT_CLIP"),
+    "grad_clip": (GRAD_CLIP, "the constant GRAD_CLIP"),
+    "clip_denoised": (True, "planning, which always clips"),
+    "warm_first": ("ddim", "futuredd_agent.samplers.WarmStart"),
+    "ddim_steps": (_ANY, "sampling_steps"),
+    "warm_steps": (_ANY, "sampling_steps"),
+    "checkpoint_every": (_ANY, "learn(checkpoint_every=...)"),
+}
+
+
+def _retired_at_default(name: str, value: Any) -> bool:
+    if name in STUDY_DEFAULTS:
+        return value == STUDY_DEFAULTS[name]
+    return name in RETIRED_FIELDS and RETIRED_FIELDS[name][0] in (_ANY, value)
+
+
+def _refuse_field(name: str, value: Any) -> None:
+    if name in STUDY_DEFAULTS:
+        raise ValueError(f"config field {name}={value!r} is a study mechanism: it moved to "
+                         f"futuredd_agent.experimental (StudyConfig; load such an agent with StudyFutureDD.load)")
+    if name in RETIRED_FIELDS:
+        raise ValueError(f"config field {name} is retired ({RETIRED_FIELDS[name][1]}); only "
+                         f"{RETIRED_FIELDS[name][0]!r} loads, not {value!r}")
+    raise ValueError(f"unknown FutureDD config keys ['{name}']")
 
 
 #: ``paper``: Decision Diffuser's released defaults plus PDT's encoder.
@@ -274,7 +244,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         horizon=100, history=20, diffusion_steps=200, unet_dim=128, unet_mults=(1, 4, 8),
         latent_dim=16, future_length=20, encoder_embed=512, encoder_layers=4, encoder_heads=4, encoder_dropout=0.1,
         batch_size=32, learning_rate=2e-4, ema_decay=0.995, ema_every=10, ema_start=2000,
-        ddim_steps=20, checkpoint_every=10_000, target_return=0.9, obs_normalization="cdf",
+        target_return=0.9, obs_normalization="cdf",
     ),
     "cpu": dict(start_padding="first", plan_latent="sample", obs_normalization="cdf", unet_full_skip=True),
 }
@@ -287,27 +257,34 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-def make_config(preset: str | FutureDDConfig = "cpu", variant: str = "futuredd", **overrides) -> FutureDDConfig:
-    """A preset, then a variant, then explicit overrides."""
+def make_config(preset: str | FutureDDConfig = "cpu", variant: str = "futuredd", config_class: type | None = None,
+                **overrides) -> FutureDDConfig:
+    """A preset, then a variant, then explicit overrides, as ``config_class`` (default: the preset's class, or
+    ``FutureDDConfig``; ``futuredd_agent.experimental.StudyConfig`` for the study's fields)."""
     if isinstance(preset, FutureDDConfig):
-        base = preset
+        config_class = config_class or type(preset)
+        base = preset.to_dict()
     elif not isinstance(preset, str):
         raise TypeError(f"config is a preset's name ({', '.join(sorted(PRESETS))}) or a FutureDDConfig, not "
                         f"{type(preset).__name__}; pass overrides as keywords, e.g. FutureDD(..., horizon=32)")
     elif preset in PRESETS:
-        base = FutureDDConfig(**PRESETS[preset])
+        base = PRESETS[preset]
     else:
         raise ValueError(f"unknown preset {preset!r}; valid presets are {sorted(PRESETS)}")
+    config_class = config_class or FutureDDConfig
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; valid variants are {sorted(VARIANTS)}")
-    unknown = set(overrides) - {f.name for f in fields(FutureDDConfig)}
+    unknown = sorted((set(base) | set(overrides)) - {f.name for f in fields(config_class)})
     if unknown:
-        raise ValueError(f"unknown FutureDD config keys {sorted(unknown)}")
+        study = [name for name in unknown if name in STUDY_DEFAULTS]
+        where = (f" ({', '.join(study)}: study mechanisms, in futuredd_agent.experimental: StudyConfig, "
+                 f"StudyFutureDD)" if study else "")
+        raise ValueError(f"unknown FutureDD config keys {unknown}{where}")
     conflicts = {k: v for k, v in overrides.items() if k in VARIANTS[variant] and v != VARIANTS[variant][k]}
     if conflicts:  # load applies the variant again: such an agent would train and save, and then fail to load
         raise ValueError(f"variant {variant!r} fixes {VARIANTS[variant]}; the overrides {conflicts} contradict it "
                          f"(use the variant whose config that is)")
-    return replace(base, **{**VARIANTS[variant], **overrides})
+    return config_class(**{**base, **VARIANTS[variant], **overrides})
 
 
 def parse_overrides(pairs: str | Sequence[str]) -> dict[str, Any]:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from futuredd_agent.config import FutureDDConfig
+from futuredd_agent.config import FUTURE_OFFSET, FutureDDConfig
 
 
 @dataclass(frozen=True)
@@ -58,14 +58,14 @@ class Episodes:
 
 
 @dataclass(frozen=True)
-class Normalizer:
+class LimitsNormalizer:
     """Maps each dim's [low, high] to [-1, 1] (Diffuser's limits normalizer)."""
 
     low: np.ndarray
     high: np.ndarray
 
     @classmethod
-    def fit(cls, data: np.ndarray) -> Normalizer:
+    def fit(cls, data: np.ndarray) -> LimitsNormalizer:
         return cls(data.min(axis=0).astype(np.float32), data.max(axis=0).astype(np.float32))
 
     @property
@@ -91,7 +91,7 @@ class Normalizer:
         return len(self.low)
 
     @classmethod
-    def from_dict(cls, data) -> Normalizer:
+    def from_dict(cls, data) -> LimitsNormalizer:
         low, high = (np.asarray(data[k], dtype=np.float32) for k in ("low", "high"))
         if low.ndim != 1 or low.shape != high.shape or not (np.isfinite(low).all() and np.isfinite(high).all()):
             raise ValueError("a limits normalizer needs finite low and high lists of one length")
@@ -163,10 +163,10 @@ class CDFNormalizer:
 
 
 #: ``FutureDDConfig.obs_normalization`` -> the normalizer class it fits.
-OBS_NORMALIZERS = {"limits": Normalizer, "cdf": CDFNormalizer}
+OBS_NORMALIZERS = {"limits": LimitsNormalizer, "cdf": CDFNormalizer}
 
 
-def normalizer_from_dict(data, expected: str, dim: int) -> Normalizer | CDFNormalizer:
+def normalizer_from_dict(data, expected: str, dim: int) -> LimitsNormalizer | CDFNormalizer:
     """A saved observation normalizer, which must be of the ``expected`` kind (the config's
     ``obs_normalization``) and cover ``dim`` dims; one without a ``kind`` is a limits normalizer, as every one
     saved before the CDF's."""
@@ -197,9 +197,9 @@ def returns_to_go(rewards: np.ndarray, terminated: bool, config: FutureDDConfig)
 class WindowSampler:
     """Samples training windows from episodes, all in numpy, as torch batches."""
 
-    def __init__(self, episodes: Episodes, config: FutureDDConfig, obs_normalizer: Normalizer | CDFNormalizer,
-                 action_normalizer: Normalizer):
-        self.config = config
+    def __init__(self, episodes: Episodes, config: FutureDDConfig, obs_normalizer: LimitsNormalizer | CDFNormalizer,
+                 action_normalizer: LimitsNormalizer, past: int = 0):
+        self.config, self.past = config, past  # past: observations before each window that a batch carries
         lengths = np.array([len(a) for a in episodes.actions])  # N_i; each has N_i + 1 rows
         self.offsets = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])
         self.n_actions = lengths
@@ -245,14 +245,14 @@ class WindowSampler:
             # return from now on, and the window's first rows are the past
             "returns": self.rtg[index[:, cfg.history - 1]][:, None],
         }
-        if cfg.prior_history:  # the k observations before the window: its first rows' past (the first row, repeated,
+        if self.past:  # the ``past`` observations before the window: its first rows' past (the first row, repeated,
             # before the episode, as planning has it)
-            before = t0[:, None] + np.arange(-cfg.prior_history, 0)
+            before = t0[:, None] + np.arange(-self.past, 0)
             batch["obs_before"] = self.obs[offset + np.clip(before, 0, n)]
         if cfg.uses_latent:
             # One stream of future steps for the whole window: t0+u .. t0+H-1+u+L-1 (row t's future is a band of it).
             # Bands of padding rows reach before the episode; their z is the first row's (FutureDDModel.loss).
-            steps = t0[:, None] + cfg.future_offset + np.arange(cfg.horizon + cfg.future_length - 1)
+            steps = t0[:, None] + FUTURE_OFFSET + np.arange(cfg.horizon + cfg.future_length - 1)
             stream_index = offset + np.clip(steps, 0, n)
             batch["stream_obs_valid"] = (steps <= n) & (steps >= 0)
             batch["stream_action_valid"] = (steps < n) & (steps >= 0)

@@ -25,7 +25,7 @@ import torch
 import pomdp_envs  # noqa: F401  (registers the ids)
 from futuredd_agent import FutureDD
 from futuredd_agent.config import parse_overrides
-from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
+from futuredd_agent.experimental.diagnostics import latent_diagnostics, planning_diagnostics
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root
 from offline_data.safe_io import write_json

@@ -92,7 +92,7 @@ def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
     import torch
 
     from futuredd_agent import FutureDD
-    from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
+    from futuredd_agent.experimental.diagnostics import latent_diagnostics, planning_diagnostics
 
     path = out / "diagnostics" / f"{spec.run_id}.json"
     if path.exists():

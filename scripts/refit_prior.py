@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from benchmarking.refit import refit_run
-from futuredd_agent.checkpoint import read_json
+from rl_common.models import read_json
 from futuredd_agent.config import parse_overrides
 from pomdp_envs.cli import HelpFormatter, positive_int
 

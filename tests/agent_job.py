@@ -24,15 +24,19 @@ from futuredd_agent import FutureDD  # noqa: E402
 
 #: Small enough that a step takes milliseconds on the CPU.
 TINY = dict(horizon=8, history=2, future_length=4, unet_dim=8, unet_mults=(1, 2), encoder_embed=16,
-            encoder_heads=2, prior_hidden=16, inverse_hidden=32, batch_size=8, diffusion_steps=5, ddim_steps=2,
-            checkpoint_every=5, ema_start=4, ema_every=2)
+            encoder_heads=2, prior_hidden=16, inverse_hidden=32, batch_size=8, diffusion_steps=5, ema_start=4,
+            ema_every=2)
+#: The tiny runs' checkpoint interval (``learn(checkpoint_every=...)``).
+CHECKPOINT_EVERY = 5
 
 
 def tiny_agent(seed: int = 0, variant: str = "futuredd", **overrides) -> FutureDD:
     env = gym.make("pomdp_envs/Hopper-D2-v0")
     mask = env.get_wrapper_attr("observation_mask")
-    return FutureDD(env.observation_space, env.action_space, config="cpu", variant=variant, seed=seed,
-                    mask=mask, **{**TINY, **overrides})
+    agent = FutureDD(env.observation_space, env.action_space, config="cpu", variant=variant, seed=seed,
+                     mask=mask, **{**TINY, **overrides})
+    agent.default_checkpoint_every = CHECKPOINT_EVERY  # learn's interval when a test gives none
+    return agent
 
 
 def tiny_episodes():
@@ -51,7 +55,7 @@ class Handshake(BaseCallback):
 
     def _on_step(self) -> bool:
         step = self.model.num_timesteps
-        if step % TINY["checkpoint_every"] == 0:  # learn writes the checkpoint before it calls back
+        if step % CHECKPOINT_EVERY == 0:  # learn writes the checkpoint before it calls back
             print(f"checkpoint {step}", flush=True)
             if step == self.wait_after:
                 sys.stdin.readline()
@@ -69,5 +73,5 @@ if __name__ == "__main__":
     torch.set_num_threads(1)
     agent = tiny_agent(seed=args.seed)
     agent.learn(tiny_episodes(), total_steps=args.total, progress_bar=False, checkpoint_dir=args.checkpoint_dir,
-                resume=args.resume, callback=Handshake(args.wait_after))
+                checkpoint_every=CHECKPOINT_EVERY, resume=args.resume, callback=Handshake(args.wait_after))
     print(f"done {agent.num_timesteps}", flush=True)

@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from agent_job import TINY, tiny_agent, tiny_episodes
+from agent_job import CHECKPOINT_EVERY, TINY, tiny_agent, tiny_episodes
 from conftest import HOPPER_D2_DIM, HOPPER_FULL_DIM
 from safetensors.torch import load_file
 from stable_baselines3.common.callbacks import BaseCallback
@@ -26,7 +26,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import pomdp_envs
 from futuredd_agent import FutureDD, make_config
-from futuredd_agent.checkpoint import AGENT_JSON, FORMAT_VERSION, TRAINER_JSON, TRAINER_WEIGHTS, WEIGHTS
+from futuredd_agent.persistence import AGENT_JSON, FORMAT_VERSION
+from futuredd_agent.samplers import DDIM, DDPM
+from rl_common.models import TRAINER_JSON, TRAINER_WEIGHTS, WEIGHTS
 
 HERE = Path(__file__).parent
 
@@ -126,7 +128,7 @@ def test_plan_latent_decides_whether_a_deterministic_plan_in_paints_the_priors_m
     first, again = (agent.predict(obs, episode_start=[True])[1].history[0, 0, obs.shape[0]:] for _ in range(2))
     np.testing.assert_array_equal(first, again)  # the episode's seeded stream: reproducible either way
     o = torch.as_tensor(agent.obs_normalizer.normalize(obs[None]))
-    mean = agent.ema.latent(o, agent.target_return, lambda shape: torch.zeros(shape))[0].detach().numpy()
+    mean = agent.ema.planning_latent(o, agent.target_return, lambda shape: torch.zeros(shape), sample=False)[0].detach().numpy()
     assert np.allclose(first, mean) == (plan_latent == "mean")
 
 
@@ -135,9 +137,9 @@ def test_per_call_overrides_reach_the_planner(trained, monkeypatch):
     calls = []
     plan = trained.ema.plan
 
-    def spy(history, lengths, target, weight, draw, sampler, steps, previous=None, shift=None):
-        calls.append((target, weight, sampler, steps))
-        return plan(history, lengths, target, weight, draw, sampler, steps, previous, shift)
+    def spy(history, lengths, target, weight, draw, sampler, previous=None, shift=None):
+        calls.append((target, weight, sampler.name, sampler.steps))
+        return plan(history, lengths, target, weight, draw, sampler, previous, shift)
 
     monkeypatch.setattr(trained.ema, "plan", spy)
     fresh = [True]  # each call plans a new episode's first step, on purpose
@@ -154,11 +156,11 @@ def test_per_call_overrides_reach_the_planner(trained, monkeypatch):
 
 
 @pytest.mark.parametrize("override", [{"guidance_weight": 3.0}, {"target_return": -2.0},
-                                      {"sampler": "ddim", "steps": 2}])
+                                      {"sampler": DDIM(2)}])
 def test_guidance_return_and_sampler_change_the_planned_action(trained, override):
     history = torch.randn(2, TINY["history"], trained.model.state_dim, generator=torch.Generator().manual_seed(0))
     lengths = torch.tensor([1, 2])
-    args = {"target_return": 0.9, "guidance_weight": 1.2, "sampler": "ddpm", "steps": TINY["diffusion_steps"]}
+    args = {"target_return": 0.9, "guidance_weight": 1.2, "sampler": DDPM(TINY["diffusion_steps"])}
 
     def plan(**kwargs):
         g = torch.Generator().manual_seed(1)
@@ -500,7 +502,7 @@ def _read_until(job, line, timeout):
 def test_kill_9_mid_training_then_resume_into_another_seed_continues_the_killed_run(tmp_path):
     """The resumed job is built with another seed: only a resume that loads the checkpoint (weights,
     optimizer, RNGs) can start at the killed step and end with the uninterrupted run's weights."""
-    every = TINY["checkpoint_every"]
+    every = CHECKPOINT_EVERY
     total, kill_at = 4 * every, 2 * every
     straight = tmp_path / "straight"
     subprocess.run(_job(straight, total), check=True, env=_job_env(), capture_output=True, timeout=JOB_TIMEOUT)
@@ -517,12 +519,12 @@ def test_kill_9_mid_training_then_resume_into_another_seed_continues_the_killed_
         job.stdin.close()
         job.stdout.close()
     assert printed == ["start 0", *(f"checkpoint {s}" for s in range(every, kill_at + 1, every))]
-    assert json.loads((killed / AGENT_JSON).read_text())["num_timesteps"] == kill_at
+    assert json.loads((killed / TRAINER_JSON).read_text())["num_timesteps"] == kill_at
 
     out = subprocess.run(_job(killed, total, "--resume", "--seed", "1"), check=True, env=_job_env(),
                          capture_output=True, text=True, timeout=JOB_TIMEOUT).stdout.split("\n")
     assert out[0] == f"start {kill_at}" and f"done {total}" in out
-    resumed, uninterrupted = load_file(str(killed / WEIGHTS)), load_file(str(straight / WEIGHTS))
+    resumed, uninterrupted = load_file(str(killed / TRAINER_WEIGHTS)), load_file(str(straight / TRAINER_WEIGHTS))
     assert resumed.keys() == uninterrupted.keys()
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in resumed)
 
@@ -545,7 +547,7 @@ def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_che
     which resume must find rather than silently start again from step 0."""
     import offline_data.safe_io as safe_io
 
-    every, ckpt = TINY["checkpoint_every"], tmp_path / "ckpt"
+    every, ckpt = CHECKPOINT_EVERY, tmp_path / "ckpt"
     tiny_agent().learn(episodes, total_steps=every, progress_bar=False, checkpoint_dir=ckpt)
     replace, calls = os.replace, []
 
@@ -568,7 +570,7 @@ def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_che
 
 
 def test_resume_refuses_another_config_another_dataset_and_corrupt_files(episodes, tmp_path):
-    every, ckpt = TINY["checkpoint_every"], tmp_path / "ckpt"
+    every, ckpt = CHECKPOINT_EVERY, tmp_path / "ckpt"
     tiny_agent().learn(episodes, total_steps=every, progress_bar=False, checkpoint_dir=ckpt)
     env = gym.make("pomdp_envs/Hopper-D2-v0")
     wider = FutureDD(env.observation_space, env.action_space, config="cpu", mask=tiny_agent().mask,
@@ -662,7 +664,7 @@ def test_a_warm_start_shifts_the_last_plan_only_once_the_window_has_moved_on(epi
     plan, seen = agent.ema.plan, []
 
     def recording(*args, shift):
-        if args[5] == "warm":
+        if args[5].name == "warm":
             seen.append(shift.tolist())
         return plan(*args, shift=shift)
 

@@ -76,7 +76,7 @@ def test_an_agent_built_from_spaces_records_the_mask_its_data_was_masked_with(tm
 def test_learn_refuses_a_step_count_that_is_no_count(total_steps):
     env = gym.make(D2)
     agent = FutureDD(env.observation_space, env.action_space, mask=D2, **TINY)
-    with pytest.raises(ValueError, match="total_steps must be an int >= 0"):
+    with pytest.raises(ValueError, match="total_timesteps must be an int >= 0"):
         agent.learn(tiny_episodes(), total_steps=total_steps, progress_bar=False)
     assert agent.num_timesteps == 0
 
@@ -88,7 +88,7 @@ def test_learn_takes_sb3s_total_timesteps_for_its_step_count():
     assert agent.num_timesteps == 2
     with pytest.raises(TypeError, match="total_steps=3 and total_timesteps=4 name the same count"):
         agent.learn(tiny_episodes(), total_steps=3, total_timesteps=4, progress_bar=False)
-    with pytest.raises(TypeError, match=r"learn needs the number of gradient steps: total_steps \(or SB3's"):
+    with pytest.raises(TypeError, match=r"learn needs the number of gradient steps: total_timesteps"):
         agent.learn(tiny_episodes(), progress_bar=False)
     assert agent.num_timesteps == 2
 

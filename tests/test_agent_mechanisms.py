@@ -7,7 +7,7 @@ import torch
 
 from benchmarking import evaluate
 from futuredd_agent import FutureDD, make_config
-from futuredd_agent.data import Normalizer, WindowSampler
+from futuredd_agent.data import LimitsNormalizer, WindowSampler
 from futuredd_agent.model import FutureDDModel
 from futuredd_agent.nets.future import FutureEncoder
 from tests.agent_job import TINY, tiny_agent, tiny_episodes
@@ -75,7 +75,7 @@ def _tiny(**overrides) -> FutureDD:
 def _model_and_batch(seed=0, **overrides):
     agent = _tiny(**overrides)
     episodes = agent.masked_episodes(tiny_episodes())
-    normalizer = Normalizer.fit(np.concatenate(episodes.observations))
+    normalizer = LimitsNormalizer.fit(np.concatenate(episodes.observations))
     batch = WindowSampler(episodes, agent.config, normalizer, agent.action_normalizer).sample(
         8, np.random.default_rng(seed))
     return agent.model, batch

@@ -14,18 +14,19 @@ from scripts_module import load_script
 from torch.distributions import Normal, kl_divergence
 
 from futuredd_agent import PRESETS, VARIANTS, make_config
-from futuredd_agent.config import FutureDDConfig, parse_overrides
+from futuredd_agent.config import FUTURE_OFFSET, LATENT_CLIP, FutureDDConfig, parse_overrides
 from futuredd_agent.data import (
     OBS_NORMALIZERS,
     CDFNormalizer,
     Episodes,
-    Normalizer,
+    LimitsNormalizer,
     WindowSampler,
     normalizer_from_dict,
 )
 from futuredd_agent.diffusion import GaussianDiffusion, cosine_beta_schedule, guided_epsilon
 from futuredd_agent.model import FutureDDModel, first_row_on_padding
 from futuredd_agent.nets.future import gaussian_kl
+from futuredd_agent.samplers import DDIM, DDPM, WarmStart
 
 UNET_CAPACITY = load_script("scripts/unet_capacity.py")
 BENCH_AGENT = load_script("scripts/bench_agent.py")
@@ -199,11 +200,11 @@ def _labelled_episodes(lengths, obs_dim=3, act_dim=2):
 
 
 def _identity_normalizer(dim):
-    return Normalizer(np.full(dim, -1, np.float32), np.ones(dim, np.float32))
+    return LimitsNormalizer(np.full(dim, -1, np.float32), np.ones(dim, np.float32))
 
 
 def test_windows_never_cross_episodes_and_pad_with_masked_zeros():
-    config = make_config("cpu", horizon=8, history=2, future_length=4, future_offset=1, start_padding="none")
+    config = make_config("cpu", horizon=8, history=2, future_length=4, start_padding="none")
     lengths = [3, 10, 5]
     sampler = WindowSampler(_labelled_episodes(lengths), config, _identity_normalizer(3), _identity_normalizer(2))
     batch = {k: v.numpy() for k, v in sampler.sample(512, np.random.default_rng(0)).items()}
@@ -220,7 +221,7 @@ def test_windows_never_cross_episodes_and_pad_with_masked_zeros():
     assert np.all((times == t0[:, None] + 1 + np.arange(config.horizon)) | ~valid)  # consecutive steps
     # The future stream: steps t0+u .. t0+H-1+u+L-1 of the same episode, zeros past its end.
     stream = batch["stream_obs"][..., 1]
-    steps = t0[:, None] + config.future_offset + np.arange(config.horizon + config.future_length - 1)
+    steps = t0[:, None] + FUTURE_OFFSET + np.arange(config.horizon + config.future_length - 1)
     obs_valid, action_valid = batch["stream_obs_valid"], batch["stream_action_valid"]
     assert np.array_equal(obs_valid, steps <= n[:, None]) and np.array_equal(action_valid, steps < n[:, None])
     assert np.all((stream == steps + 1) | ~obs_valid) and np.all(stream[~obs_valid] == 0)
@@ -250,7 +251,7 @@ def test_padded_rows_and_future_tokens_do_not_change_any_loss():
 
 
 def test_start_padding_windows_begin_before_the_episode_and_repeat_its_first_row():
-    config = make_config("cpu", horizon=8, history=3, future_length=4, future_offset=1, start_padding="first")
+    config = make_config("cpu", horizon=8, history=3, future_length=4, start_padding="first")
     lengths = [1, 6]
     sampler = WindowSampler(_labelled_episodes(lengths), config, _identity_normalizer(3), _identity_normalizer(2))
     assert len(sampler) == 1 + 6  # every step with an action is a current row, the first ones included
@@ -314,7 +315,7 @@ def test_one_paper_training_step(hopper_random_episodes):
                         [e["actions"].astype(np.float32) for e in hopper_random_episodes],
                         [e["rewards"].astype(np.float32) for e in hopper_random_episodes],
                         [bool(e["terminations"][-1]) for e in hopper_random_episodes])
-    sampler = WindowSampler(episodes, config, Normalizer.fit(np.concatenate(episodes.observations)),
+    sampler = WindowSampler(episodes, config, LimitsNormalizer.fit(np.concatenate(episodes.observations)),
                             _identity_normalizer(3))
     model = FutureDDModel(HOPPER_FULL_DIM, 3, config)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
@@ -333,10 +334,10 @@ def test_planned_trajectories_stay_in_the_clipped_range():
     config = make_config("cpu", horizon=8, history=2)
     model = FutureDDModel(3, 2, config).eval()
     history = torch.zeros(4, config.history, model.state_dim)
-    _, x0 = model.plan(history, torch.tensor([1, 2, 2, 1]), 0.9, 1.2, _draw(), "ddpm", config.diffusion_steps)
+    _, x0 = model.plan(history, torch.tensor([1, 2, 2, 1]), 0.9, 1.2, _draw(), DDPM(config.diffusion_steps))
     planned = x0[:, config.history:]
     assert planned[..., :3].abs().max() <= 1.0 + 1e-4
-    assert planned[..., 3:].abs().max() <= config.latent_clip + 1e-4
+    assert planned[..., 3:].abs().max() <= LATENT_CLIP + 1e-4
 
 
 def test_a_warm_start_seeds_each_env_with_its_last_plan_shifted_only_where_asked(monkeypatch):
@@ -350,7 +351,7 @@ def test_a_warm_start_seeds_each_env_with_its_last_plan_shifted_only_where_asked
         return start
 
     monkeypatch.setattr(model.diffusion, "ddpm", capture)
-    model.plan(previous[:, :2], torch.tensor([2, 2]), 0.9, 1.2, _draw(), "warm", 2, previous,
+    model.plan(previous[:, :2], torch.tensor([2, 2]), 0.9, 1.2, _draw(), WarmStart(2, DDIM(2)), previous,
                torch.tensor([True, False]))
     assert starts[0][0, :, 0].tolist() == [1.0, 2.0, 3.0, 3.0]  # one row on, the last row repeated
     assert starts[0][1, :, 0].tolist() == [0.0, 1.0, 2.0, 3.0]  # its window has not moved: as it was
@@ -430,7 +431,7 @@ def test_saved_normalizers_come_back_of_their_kind_and_a_mismatch_or_bad_one_is_
         back = normalizer_from_dict(json.loads(json.dumps(cls.fit(data).to_dict())), kind, data.shape[1])
         assert isinstance(back, cls) and np.array_equal(back.normalize(data), cls.fit(data).normalize(data))
     old = {"low": [0.0, 0.0], "high": [1.0, 1.0]}  # saved before normalizers had a kind
-    assert isinstance(normalizer_from_dict(old, "limits", 2), Normalizer)
+    assert isinstance(normalizer_from_dict(old, "limits", 2), LimitsNormalizer)
     with pytest.raises(ValueError, match="'limits' where the config's obs_normalization is 'cdf'"):
         normalizer_from_dict(old, "cdf", 2)
     bad = {**CDFNormalizer.fit(data).to_dict(), "probs": [[0.5], [0.5]]}
@@ -517,16 +518,18 @@ def test_the_speed_benchmark_records_each_training_round_so_load_noise_is_visibl
     ({"beta": "abc"}, "beta must be a float, not 'abc'"),
     ({"history": 2.5}, "history must be an int, not 2.5"),
     ({"history": True}, "history must be an int, not True"),
-    ({"clip_denoised": "no"}, "clip_denoised must be a bool"),
+    ({"unet_full_skip": "no"}, "unet_full_skip must be a bool"),
     ({"unet_mults": ()}, "non-empty tuple of positive ints"),
     ({"ema_every": 0}, "got ema_every=0"),
     ({"encoder_heads": 0}, "got encoder_heads=0"),
-    ({"diffusion_steps": 1, "ddim_steps": 1, "warm_steps": 1}, "diffusion_steps >= 2"),
-    ({"grad_clip": -1.0}, "grad_clip > 0"),
+    ({"diffusion_steps": 1}, "diffusion_steps >= 2"),
+    ({"learning_rate": -1.0}, "learning_rate > 0"),
+    ({"sampling_steps": 0}, "1 <= sampling_steps <= diffusion_steps"),
+    ({"sampler": "ddpm", "sampling_steps": 3}, "DDPM samples all 20 steps"),
     ({"ema_decay": 1.5}, "0 <= ema_decay <= 1"),
     ({"beta": float("nan")}, "need finite numbers: beta"),
     ({"learning_rate": float("inf")}, "need finite numbers: learning_rate"),
-    ({"log_std_min": 3.0}, "log_std_min < log_std_max"),
+    ({"grad_clip": 0.5}, "unknown FutureDD config keys ['grad_clip']"),
 ])
 def test_a_bad_config_is_refused_at_construction_saying_what_was_expected(overrides, message):
     with pytest.raises(ValueError, match=re.escape(message)):
@@ -536,10 +539,10 @@ def test_a_bad_config_is_refused_at_construction_saying_what_was_expected(overri
 def test_a_variants_own_field_cannot_be_overridden_and_lists_parse_from_text():
     with pytest.raises(ValueError, match=r"variant 'dd' fixes \{'latent_dim': 0\}"):
         make_config("cpu", "dd", latent_dim=8)  # trained and saved, it would not load: load applies the variant
-    with pytest.raises(ValueError, match="prior_refit_steps refits a prior"):
-        make_config("cpu", "dd", prior_refit_steps=5)
-    overrides = parse_overrides("unet_mults=[1,2],beta=0.05,latent_inpaint=obs")
-    assert overrides == {"unet_mults": [1, 2], "beta": 0.05, "latent_inpaint": "obs"}
+    with pytest.raises(ValueError, match="study mechanisms, in futuredd_agent.experimental"):
+        make_config("cpu", prior_refit_steps=5)
+    overrides = parse_overrides("unet_mults=[1,2],beta=0.05,sampler=ddim")
+    assert overrides == {"unet_mults": [1, 2], "beta": 0.05, "sampler": "ddim"}
     config = make_config("cpu", **overrides)
     assert config.unet_mults == (1, 2) and config == make_config("cpu", unet_mults=(1, 2), beta=0.05,
-                                                                 latent_inpaint="obs")  # a list is a tuple
+                                                                 sampler="ddim")  # a list is a tuple

@@ -168,7 +168,7 @@ class FutureEncoder(nn.Module):
 class Prior(nn.Module):
     """p(z | o, R): an embedding of o (and R), ``depth - 1`` further hidden layers, then a linear layer.
 
-    The paper's prior has depth 1; a deeper one (``prior_layers``) can match a sharper encoder.
+    The paper's prior has depth 1.
     """
 
     def __init__(self, obs_dim: int, latent_dim: int, use_return: bool, hidden: int = 128,
@@ -185,14 +185,3 @@ class Prior(nn.Module):
         """obs (..., obs_dim), returns (..., 1)."""
         x = torch.cat([obs, returns], dim=-1) if self.use_return else obs
         return self.head(self.embed(x))
-
-
-class ReturnHead(nn.Sequential):
-    """g(o, z): the return-to-go a latent leads to, for choosing among prior samples (sample and select)."""
-
-    def __init__(self, obs_dim: int, latent_dim: int, hidden: int = 128):
-        super().__init__(nn.Linear(obs_dim + latent_dim, hidden), nn.Mish(), nn.Linear(hidden, hidden), nn.Mish(),
-                         nn.Linear(hidden, 1))
-
-    def forward(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        return super().forward(torch.cat([obs, z], dim=-1))[..., 0]

@@ -1,8 +1,7 @@
-"""Agent files: safetensors for tensors, JSON for everything else; loading never unpickles.
+"""What every saved model of the project shares: flat Box spaces and masks as JSON, safetensors read and written
+with clear errors, strict state-dict loading, and the check that a saved folder holds the kind of model asked for.
 
-A saved agent is a directory holding ``weights.safetensors`` and ``agent.json``;
-a training checkpoint adds ``trainer.safetensors`` (optimizer, RNG) and
-``trainer.json``. Directories are written beside the target and renamed over it.
+Loading never unpickles: tensors are safetensors, everything else JSON.
 """
 
 from __future__ import annotations
@@ -20,17 +19,20 @@ from safetensors.torch import load_file, save_file
 
 from offline_data.safe_io import recover
 
-WEIGHTS, AGENT_JSON = "weights.safetensors", "agent.json"
-BASELINE_JSON = "baseline.json"  # a saved baseline's (``baselines.persistence``)
-#: The JSON that names each kind of saved model.
-SAVED_MODEL_JSONS = {AGENT_JSON: "a FutureDD agent", BASELINE_JSON: "a baseline"}
+WEIGHTS = "weights.safetensors"
 TRAINER_WEIGHTS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
-FORMAT_VERSION = 2  # 2: the banded future encoder
+#: The JSON that names each kind of saved model (each package registers its own: ``register_saved_kind``).
+SAVED_MODEL_JSONS: dict[str, str] = {}
+
+
+def register_saved_kind(json_name: str, what: str) -> None:
+    """Name the JSON file that marks a saved ``what``, so that loading one kind from another's folder says so."""
+    SAVED_MODEL_JSONS[json_name] = what
 
 
 def box_to_dict(space: gym.spaces.Box) -> dict[str, Any]:
     if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-        raise ValueError(f"FutureDD needs flat Box observation and action spaces; got {space}")
+        raise ValueError(f"expected flat Box observation and action spaces; got {space}")
     return {"low": space.low.tolist(), "high": space.high.tolist(), "dtype": str(space.dtype)}
 
 
@@ -43,10 +45,9 @@ def same_box(a: gym.spaces.Box, b: gym.spaces.Box) -> bool:
     return a.shape == b.shape and np.array_equal(a.low, b.low) and np.array_equal(a.high, b.high)
 
 
-def versions() -> dict[str, str]:
-    from futuredd_agent import __version__
-
-    return {"futuredd_agent": __version__, "torch": torch.__version__, "numpy": np.__version__,
+def versions(package_version: str) -> dict[str, str]:
+    """The versions a saved model records beside ``package_version`` (the saving package's)."""
+    return {"futuredd_agent": package_version, "torch": torch.__version__, "numpy": np.__version__,
             "gymnasium": gym.__version__, "python": platform.python_version()}
 
 
@@ -61,6 +62,15 @@ def read_json(path: Path) -> dict[str, Any]:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path} is corrupt: not valid JSON ({err})") from err
+
+
+def read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise FileNotFoundError(f"missing {path.name} in {path.parent}: not a complete saved model")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise ValueError(f"{path} is corrupt: cannot read safetensors ({err})") from err
 
 
 def open_saved(path: str | Path, json_name: str, what: str, format_version: int) -> tuple[Path, dict[str, Any]]:
@@ -79,15 +89,6 @@ def open_saved(path: str | Path, json_name: str, what: str, format_version: int)
     if meta["format_version"] != format_version:
         raise ValueError(f"{path} has format version {meta['format_version']}; expected {format_version}")
     return path, meta
-
-
-def read_tensors(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise FileNotFoundError(f"missing {path.name} in {path.parent}: not a complete saved model")
-    try:
-        return load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as err:
-        raise ValueError(f"{path} is corrupt: cannot read safetensors ({err})") from err
 
 
 def load_state_strict(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str, source: Path) -> None:
@@ -145,10 +146,9 @@ def check_env_mask(saved_mask, env, source) -> None:
         check_same_mask(saved_mask, env_mask(env), f"{source} was trained on observations masked", "the env")
 
 
-def refuse_overtrained(directory: Path, saved_steps: int, total_steps: int) -> None:
-    """A training state of more steps than ``total_steps`` cannot be resumed to them: loading it would return a
-    model trained longer than asked, and a record that says otherwise (a run cut off, then rerun with a smaller
-    budget into the same folder)."""
-    if int(saved_steps) > total_steps:
-        raise ValueError(f"the training state in {directory} has trained {saved_steps} steps, more than the "
-                         f"{total_steps} asked for: use another checkpoint_dir, or ask for at least {saved_steps}")
+def check_env_spaces(env, observation_space: gym.spaces.Box, action_space: gym.spaces.Box) -> None:
+    """An env (a vector env's single spaces) whose spaces are not the saved model's is a ValueError."""
+    for name, saved in (("observation", observation_space), ("action", action_space)):
+        actual = getattr(env, f"single_{name}_space", None) or getattr(env, f"{name}_space")
+        if not isinstance(actual, gym.spaces.Box) or not same_box(saved, actual):
+            raise ValueError(f"the env's {name} space {actual} does not match the checkpoint's {saved}")

@@ -1,0 +1,13 @@
+"""Mechanisms of the latent study, beside the core: each was measured, none beat the paper's FutureDD or Decision
+Diffuser (docs/studies.md), and each still runs from the study scripts.
+
+``StudyConfig`` adds their fields to the core config; ``StudyModel`` overrides one method of the core model per
+mechanism (the future term, the diffusion loss, the prior, the planning latent, the inverse dynamics);
+``StudyFutureDD`` is the agent that builds them, and refits a prior on a trained encoder.
+"""
+
+from futuredd_agent.experimental.agent import PRIOR_FIELDS, StudyFutureDD
+from futuredd_agent.experimental.config import StudyConfig, make_study_config
+from futuredd_agent.experimental.model import StudyModel
+
+__all__ = ["PRIOR_FIELDS", "StudyConfig", "StudyFutureDD", "StudyModel", "make_study_config"]
