@@ -15,11 +15,11 @@ from pathlib import Path
 import gymnasium as gym
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's conftest.py
 
-from conftest import random_episodes  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
+from conftest import random_episodes  # noqa: E402
 from futuredd_agent import FutureDD  # noqa: E402
 
 #: Small enough that a step takes milliseconds on the CPU.

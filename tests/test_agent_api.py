@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 import torch
 from agent_job import TINY, tiny_agent, tiny_episodes
-from conftest import HOPPER_D2_DIM, HOPPER_FULL_DIM
 from safetensors.torch import load_file
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -25,6 +24,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import pomdp_envs
+from conftest import HOPPER_D2_DIM, HOPPER_FULL_DIM
 from futuredd_agent import FutureDD, make_config
 from futuredd_agent.checkpoint import AGENT_JSON, FORMAT_VERSION, TRAINER_JSON, TRAINER_WEIGHTS, WEIGHTS
 

@@ -6,10 +6,10 @@ import minari
 import pytest
 import torch
 from agent_job import TINY, tiny_episodes
-from conftest import HOPPER_D2_DIM, HOPPER_FULL_DIM
 
 import pomdp_envs  # noqa: F401  (registers the ids)
 from baselines import TD3BC, OfflineSAC
+from conftest import HOPPER_D2_DIM, HOPPER_FULL_DIM
 from futuredd_agent import DecisionDiffuser, FutureDD, FutureDDWithoutReturn
 from pomdp_envs import as_mask, get_mask
 

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import HOPPER_FULL_DIM
 from scripts_module import load_script
 from torch.distributions import Normal, kl_divergence
 
+from conftest import HOPPER_FULL_DIM
 from futuredd_agent import PRESETS, VARIANTS, make_config
 from futuredd_agent.config import FutureDDConfig, parse_overrides
 from futuredd_agent.data import (
@@ -27,7 +27,6 @@ from futuredd_agent.diffusion import GaussianDiffusion, cosine_beta_schedule, gu
 from futuredd_agent.model import FutureDDModel, first_row_on_padding
 from futuredd_agent.nets.future import gaussian_kl
 
-UNET_CAPACITY = load_script("scripts/unet_capacity.py")
 BENCH_AGENT = load_script("scripts/bench_agent.py")
 
 
@@ -454,25 +453,6 @@ def test_obs_normalization_is_checked_and_both_presets_use_decision_diffusers_cd
     assert FutureDDConfig().obs_normalization == "limits"  # what a config saved before the field meant
     with pytest.raises(ValueError, match="obs_normalization must be one of"):
         make_config("cpu", obs_normalization="gauss")
-
-
-def test_the_full_skip_lets_a_narrow_unet_pass_eps_through():
-    """Diffuser's U-Net drops its first stage's features, so everything it outputs has passed the down-sampled
-    stages: with more channels than those hold, it cannot learn eps ~ x_k (docs/studies.md, "The U-Net's full skip")."""
-    errors = {skip: UNET_CAPACITY.channel_errors(12, 16, skip, steps=120, seed=0, batch=32, horizon=8,
-                                                 learning_rate=1e-3).mean() for skip in (False, True)}
-    assert errors[True] < 0.7 * errors[False], errors
-
-
-def test_the_capacity_script_writes_a_record_per_net_and_skips_it_on_a_rerun(tmp_path, capsys):
-    argv = ["--channels", "6", "--widths", "8", "--steps", "2", "--out", str(tmp_path)]
-    assert UNET_CAPACITY.main(argv) == 0
-    record = json.loads((tmp_path / "c6-w8-skip-s0-2.json").read_text())
-    assert record["full_skip"] and len(record["errors"]) == 6
-    assert "| 6 | 8 | yes | 2 |" in (tmp_path / "table.md").read_text()
-    capsys.readouterr()
-    UNET_CAPACITY.main(argv)
-    assert "c6-w8" not in capsys.readouterr().out.split("| channels")[0]  # nothing retrained
 
 
 def test_the_full_skip_is_off_in_the_paper_preset_and_saved_with_the_config():

@@ -9,13 +9,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import HOPPER_D2_DIM
 from stable_baselines3.common.callbacks import BaseCallback
 
 from baselines import TD3BC, OfflineSAC, OnlineSAC
 from baselines.offline import OBS_STD_EPS, replay_buffer_from
 from benchmarking import evaluate
 from benchmarking.methods import DIFFUSION_METHODS, METHODS, train_method
+from conftest import HOPPER_D2_DIM
 
 OFFLINE = [name for name, m in METHODS.items() if m.offline and name not in DIFFUSION_METHODS]
 

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import HOPPER_FULL_DIM
 from scripts_module import load_script
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -28,6 +27,7 @@ from benchmarking.report import (
 )
 from benchmarking.runs import ONLINE, REPO_ROOT, RunSpec, boot_id, finished, git_commit, run_lock, run_one
 from benchmarking.sweep import run_sweep
+from conftest import HOPPER_FULL_DIM
 from offline_data.checkpoints import dataset_version
 
 

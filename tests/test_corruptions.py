@@ -3,9 +3,9 @@
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import rollout, stack
 
 import pomdp_envs
+from conftest import rollout, stack
 from pomdp_envs import CorruptObservation, ObservationCorruption
 
 ALL_ON = {"noise_std": 0.1, "dropout_prob": 0.1, "flicker_prob": 0.2}

@@ -142,12 +142,6 @@ def test_the_gap_table_keeps_dataset_versions_apart():
     assert "| hopper-medium-v1 | 60.0 (n=1) | 20.0 (n=1) | 40.0 |" in text
 
 
-def test_the_studies_stay_on_the_datasets_they_ran_on():
-    import latent_study
-
-    assert latent_study.spec_of("futuredd", "Hopper", "medium", "D2", 0, 10, 10).dataset_version == 0
-
-
 def test_a_named_run_ships_beside_the_earlier_one_and_thins_medium_replay(manifest, tmp_path, monkeypatch):
     """A retrain that cannot be merged (its actors differ at shared steps) is exported under <task>/<run>/: a new
     version whose files cannot collide with version 0's, and the run that training resumes from."""

@@ -12,10 +12,10 @@ import gymnasium as gym
 import minari
 import numpy as np
 import pytest
-from conftest import HOPPER_FULL_DIM
 from minari.data_collector import EpisodeBuffer
 
 import pomdp_envs
+from conftest import HOPPER_FULL_DIM
 from offline_data import minari_write
 from offline_data.checkpoints import dataset_version, shipped_manifest
 from offline_data.collect import (

@@ -3,9 +3,9 @@
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import HOPPER_D2_DIM
 
 from benchmarking import evaluate
+from conftest import HOPPER_D2_DIM
 from offline_data.references import D4RL_REF_SCORES
 
 ENV_ID = "pomdp_envs/Hopper-D2-v0"

@@ -5,9 +5,9 @@ import re
 
 import gymnasium as gym
 import pytest
-from conftest import HOPPER_D2_DIM
 
 from baselines import TD3BC, OnlineSAC
+from conftest import HOPPER_D2_DIM
 from futuredd_agent import FutureDD
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root

@@ -6,9 +6,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-from conftest import BASE_TASKS, HOPPER_FULL_DIM, rollout, stack
 
 import pomdp_envs
+from conftest import BASE_TASKS, HOPPER_FULL_DIM, rollout, stack
 from pomdp_envs import PRESETS, ObservationMask
 from pomdp_envs.tasks import DM_CONTROL, MUJOCO
 

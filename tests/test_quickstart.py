@@ -6,10 +6,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import HOPPER_FULL_DIM
 from scripts_module import load_script
 
 from benchmarking.runs import LOCKS, RunSpec
+from conftest import HOPPER_FULL_DIM
 from offline_data.checkpoints import dataset_version
 
 REPO = Path(__file__).resolve().parent.parent

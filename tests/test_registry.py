@@ -8,10 +8,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import ALL_IDS, BASE_TASKS
 from gymnasium.utils.env_checker import check_env
 
 import pomdp_envs
+from conftest import ALL_IDS, BASE_TASKS
 from pomdp_envs.catalog import catalog, format_markdown
 from pomdp_envs.tasks import DM_CONTROL, MUJOCO, ROBOTICS
 

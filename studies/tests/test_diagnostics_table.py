@@ -1,12 +1,16 @@
-"""scripts/diagnostics_table.py: diagnose_latent.py reports grouped by config, with ranges and means over seeds."""
+"""studies/diagnostics_table.py: diagnose_latent.py reports grouped by config, with ranges and means over seeds."""
 
 import json
+import sys
+from pathlib import Path
 
 import pytest
-from scripts_module import load_script
 
-from benchmarking.diagnostics_table import group_reports, markdown_table, summarize
-from futuredd_agent.config import make_config
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # studies/, as its scripts have it when they run
+
+from diagnostics_table import group_reports, main, markdown_table, summarize  # noqa: E402
+
+from futuredd_agent.config import make_config  # noqa: E402
 
 
 def _report(path, next_obs, action, *, variant="futuredd", oracle=None, kl=None, drop_field=None, **overrides):
@@ -78,7 +82,7 @@ def test_two_configs_under_one_label_a_repeated_report_and_a_foreign_file_are_re
 def test_the_script_prints_and_writes_the_table_and_the_summary(tmp_path, capsys):
     paths = [_report(tmp_path / "a_seed0.json", 0.05, 0.08), _report(tmp_path / "a_seed1.json", 0.07, 0.10)]
     out, summary = tmp_path / "t" / "table.md", tmp_path / "summary.json"
-    load_script("scripts/diagnostics_table.py").main([*map(str, paths), "--out", str(out), "--json", str(summary)])
+    main([*map(str, paths), "--out", str(out), "--json", str(summary)])
     printed = capsys.readouterr().out
     assert "| `a` | 2 |" in printed and out.read_text() == printed
     assert json.loads(summary.read_text())["a"]["plans"]["prior"]["next_obs_mse"]["mean"] == pytest.approx(0.06)

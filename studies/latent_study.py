@@ -1,9 +1,9 @@
 """The latent study: which mechanisms make FutureDD's future latent help, against Decision Diffuser.
 
-    python scripts/latent_study.py --steps 10000 --seeds 0 1 2 3 4 --out results/latent_study
-    python scripts/latent_study.py --configs dd fdd_obs --kinds medium-expert --seeds 0 --steps 4000 \\
+    python studies/latent_study.py --steps 10000 --seeds 0 1 2 3 4 --out results/latent_study
+    python studies/latent_study.py --configs dd fdd_obs --kinds medium-expert --seeds 0 --steps 4000 \\
         --out results/latent_pilot                                  # a scaled-down pilot
-    python scripts/latent_study.py --out results/latent_study --report-only
+    python studies/latent_study.py --out results/latent_study --report-only
 
 Each configuration (``CONFIGS``: a method and FutureDD config overrides, one
 source of truth) is trained on each dataset with each seed through the

@@ -1,8 +1,8 @@
 """Whether a temporal U-Net can carry eps through its stages: each net is trained at the last diffusion step, where
 x_k is all noise and eps is x_k itself, on white noise of a task's channel count, and its per-channel error reported.
 
-    python scripts/unet_capacity.py --out results/unet_capacity
-    python scripts/unet_capacity.py --channels 17 --widths 32 --steps 300   # a quick look
+    python studies/unet_capacity.py --out results/unet_capacity
+    python studies/unet_capacity.py --channels 17 --widths 32 --steps 300   # a quick look
 
 A channel a net cannot pass shows an error near 1 (that of predicting 0). No dataset is read: this tests the
 architecture alone (docs/studies.md, "The U-Net's full skip"). One JSON per (channels, width, full skip, seed)

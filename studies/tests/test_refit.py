@@ -1,13 +1,18 @@
-"""benchmarking.refit: a finished run's saved agent with its prior fitted afresh, evaluated as a run of its own."""
+"""studies/refit.py: a finished run's saved agent with its prior fitted afresh, evaluated as a run of its own."""
 
 import copy
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
-from benchmarking.refit import refit_run, refit_spec
-from benchmarking.runs import RunSpec, finished, run_one
-from futuredd_agent import FutureDD
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # studies/, as its scripts have it when they run
+
+from refit import refit_run, refit_spec  # noqa: E402
+
+from benchmarking.runs import RunSpec, finished, run_one  # noqa: E402
+from futuredd_agent import FutureDD  # noqa: E402
 
 SOURCE = RunSpec("futuredd", "Hopper", "medium", "D2", 0, steps=3, eval_episodes=1, max_episode_steps=5,
                  config="free_bits=0.5")

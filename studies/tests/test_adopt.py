@@ -1,17 +1,22 @@
-"""benchmarking.adopt and scripts/adopt_runs.py: a preset change retires the grid's stale diffusion runs and adopts
+"""studies/adopt.py and studies/adopt_runs.py: a preset change retires the grid's stale diffusion runs and adopts
 the study runs whose config the preset now gives."""
 
 import dataclasses
 import json
+import sys
+from pathlib import Path
 
 import pytest
-from scripts_module import load_script
 
-from benchmarking import adopt
-from benchmarking.runs import RunSpec, finished
-from futuredd_agent.config import PRESETS, make_config
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # studies/, as its scripts have it when they run
 
-script = load_script("scripts/adopt_runs.py")
+import adopt  # noqa: E402
+
+from benchmarking.runs import RunSpec, finished  # noqa: E402
+from futuredd_agent.config import PRESETS, make_config  # noqa: E402
+from tests.scripts_module import load_script  # noqa: E402
+
+script = load_script("studies/adopt_runs.py")
 #: The preset change the tests make: the full skip turned the other way from today's ``cpu``.
 FLIPPED = not make_config("cpu").unet_full_skip
 CHANGE = f"unet_full_skip={json.dumps(FLIPPED)}"

@@ -1,8 +1,8 @@
 """What each planning sampler costs in score: one trained agent per method and seed, evaluated with every sampler
 on the same episode seeds.
 
-    python scripts/sampler_quality.py --steps 4000 --seeds 0 1 2 --out results/sampler_quality
-    python scripts/sampler_quality.py --out results/sampler_quality --report-only
+    python studies/sampler_quality.py --steps 4000 --seeds 0 1 2 --out results/sampler_quality
+    python studies/sampler_quality.py --out results/sampler_quality --report-only
 
 Training goes through the benchmark (``benchmarking.run_sweep``): each (method, seed) run trains once, is
 evaluated with DDPM over all K steps (the benchmark's JSON, under ``--out``), and saves its agent under

@@ -1,15 +1,16 @@
-"""scripts/replan.py: saved agents re-evaluated with planning settings changed."""
+"""studies/replan.py: saved agents re-evaluated with planning settings changed."""
 
 import json
 
 import pytest
-from agent_job import tiny_agent, tiny_episodes
-from scripts_module import load_script
+
+from tests.agent_job import tiny_agent, tiny_episodes
+from tests.scripts_module import load_script
 
 
 @pytest.fixture(scope="module")
 def replan():
-    return load_script("scripts/replan.py")
+    return load_script("studies/replan.py")
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""scripts/tune_guidance.py: validation episodes apart from the test episodes, the best setting per configuration,
+"""studies/tune_guidance.py: validation episodes apart from the test episodes, the best setting per configuration,
 and re-evaluation that, at the untuned setting, reproduces the benchmark's own evaluation."""
 
 import json
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # studies/, as its scripts have it when they run
 
 import tune_guidance  # noqa: E402
 

@@ -1,10 +1,10 @@
 """Tune the planner's inference settings (guidance weight, target return) on saved agents, the same way for every
 method, on validation episodes; then re-evaluate every run at its method's chosen setting on the test episodes.
 
-    python scripts/tune_guidance.py --results results/latent_study --agents runs/latent_study/agents \\
+    python studies/tune_guidance.py --results results/latent_study --agents runs/latent_study/agents \\
         --configs dd futuredd --kinds medium-expert --seeds 0 1 --out results/guidance_tuning
-    python scripts/tune_guidance.py ... --apply results/latent_study_tuned     # then the tuned table:
-    python scripts/latent_study.py --out results/latent_study_tuned --report-only
+    python studies/tune_guidance.py ... --apply results/latent_study_tuned     # then the tuned table:
+    python studies/latent_study.py --out results/latent_study_tuned --report-only
 
 Neither setting enters training (``target_return`` is the data's best
 return-to-go unless set, ``guidance_weight`` only weighs the two denoiser

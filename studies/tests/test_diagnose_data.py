@@ -1,17 +1,17 @@
-"""scripts/diagnose_data.py: flipped episodes, and the share of [-1, 1] each normalizer gives a dim's bulk."""
+"""studies/diagnose_data.py: flipped episodes, and the share of [-1, 1] each normalizer gives a dim's bulk."""
 
 import numpy as np
 import pytest
-from scripts_module import load_script
 
 from futuredd_agent.data import OBS_NORMALIZERS, Episodes
+from tests.scripts_module import load_script
 
 NAMES = ["qpos[0]", "qpos[1]", "qvel[0]"]
 
 
 @pytest.fixture(scope="module")
 def diagnose_data():
-    return load_script("scripts/diagnose_data.py")
+    return load_script("studies/diagnose_data.py")
 
 
 def cheetahs(n_episodes=10, steps=200, flipped=(0,), seed=0) -> Episodes:

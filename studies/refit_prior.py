@@ -1,6 +1,6 @@
 """Fit a finished FutureDD run's prior afresh on its frozen encoder, and evaluate it as a run of its own.
 
-    python scripts/refit_prior.py results/latent_skip/walker2d-medium-D2/futuredd[...]/seed*.json \
+    python studies/refit_prior.py results/latent_skip/walker2d-medium-D2/futuredd[...]/seed*.json \
         --set prior_history=3 --steps 3000 --out results/prior_refit
 
 Each run's saved agent (its JSON's ``model_dir``: run it with ``--save-agents``) keeps its encoder, U-Net and
@@ -16,7 +16,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from benchmarking.refit import refit_run
+from refit import refit_run
+
 from futuredd_agent.checkpoint import read_json
 from futuredd_agent.config import parse_overrides
 from pomdp_envs.cli import HelpFormatter, positive_int

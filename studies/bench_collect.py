@@ -1,7 +1,7 @@
 """Our collector against Minari's DataCollector: the same shipped actor, the same env, one run.
 
     pip install -e ".[bench]"   # Minari's DataCollector needs jax
-    python scripts/bench_collect.py --task Hopper --kind medium --steps 20000 --out runs/bench/collect.json
+    python studies/bench_collect.py --task Hopper --kind medium --steps 20000 --out runs/bench/collect.json
 
 Each side collects about ``--steps`` steps and writes an hdf5 dataset into a
 temporary root; steps/s counts collection and writing together, and each is

@@ -1,6 +1,6 @@
 """After a preset changes: move the grid's runs it no longer gives out of the way, and adopt the study runs it gives.
 
-    python scripts/adopt_runs.py results/figure2 --retire-to results/figure2_grid \
+    python studies/adopt_runs.py results/figure2 --retire-to results/figure2_grid \
         --adopt results/unet_study --seeds 1 2 3 4
 
 A diffusion run in the grid whose recorded config its preset no longer gives (``benchmarking.runs.preset_drift``)
@@ -16,7 +16,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from benchmarking.adopt import adoptions, drifted, retire, write_adoptions
+from adopt import adoptions, drifted, retire, write_adoptions
+
 from pomdp_envs.cli import HelpFormatter
 
 

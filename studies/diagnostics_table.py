@@ -2,6 +2,10 @@
 mean of each plan's errors and of KL(q || prior), so that the latent study's plan-error tables come from a project
 script rather than a one-off aggregation.
 
+    python studies/diagnostics_table.py results/figure2_diagnostics/walker2d-medium-D2_*.json
+    python studies/diagnostics_table.py results/prior_refit/diagnostics/*.json --out table.md \
+        --json summary.json
+
 Reports group by what made them: the dataset, the env, its mask, the number of windows and the agent's whole
 config (a field newer than a report takes its default). A file, or an agent (``model``), given twice is refused.
 A group's label is its first report's file name without ``_seed<k>``.
@@ -9,6 +13,7 @@ A group's label is its first report's file name without ``_seed<k>``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 from pathlib import Path
@@ -16,6 +21,8 @@ from statistics import mean
 from typing import Any
 
 from futuredd_agent.config import FutureDDConfig
+from offline_data.safe_io import atomic_path, write_json
+from pomdp_envs.cli import HelpFormatter
 
 #: (key in the report's ``planning``, column label). "prior": the plan planning makes (z from the prior), whose
 #: errors are ``planning``'s top-level ``plan_next_obs_mse`` and ``plan_action_mse``.
@@ -109,3 +116,23 @@ def markdown_table(groups: dict[str, list[dict[str, Any]]]) -> str:
                          f"{format_stat(plan['next_obs_mse'])} ({format_stat(plan['action_mse'])})")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    parser.add_argument("reports", nargs="+", help="diagnose_latent.py --out files")
+    parser.add_argument("--out", default=None, help="also write the markdown table here")
+    parser.add_argument("--json", default=None, help="write each group's summary here")
+    args = parser.parse_args(argv)
+    groups = group_reports(args.reports)
+    table = markdown_table(groups)
+    print(table)
+    if args.out:
+        with atomic_path(args.out) as tmp:
+            tmp.write_text(table + "\n")
+    if args.json:
+        write_json(Path(args.json), {label: summarize(reports) for label, reports in groups.items()})
+
+
+if __name__ == "__main__":
+    main()

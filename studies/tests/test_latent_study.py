@@ -1,4 +1,4 @@
-"""scripts/latent_study.py's table: scores and diagnostics per dataset and configuration, never pooled across
+"""studies/latent_study.py's table: scores and diagnostics per dataset and configuration, never pooled across
 datasets."""
 
 import json
@@ -6,7 +6,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # studies/, as its scripts have it when they run
 
 import latent_study  # noqa: E402
 
@@ -47,3 +47,7 @@ def test_only_finished_diffusion_runs_with_a_saved_agent_are_diagnosed(tmp_path)
         (agents / specs[name].run_id).mkdir(parents=True)
     # futuredd has no agent, fdd_lw01 no result, and BC is no diffusion agent
     assert latent_study.diagnosable(list(specs.values()), tmp_path, agents) == [specs["dd"]]
+
+
+def test_the_studies_stay_on_the_datasets_they_ran_on():
+    assert latent_study.spec_of("futuredd", "Hopper", "medium", "D2", 0, 10, 10).dataset_version == 0

@@ -1,7 +1,7 @@
 """What in a dataset makes it hard to plan in: its flipped episodes, and how much of [-1, 1] each observation
 normalizer gives the bulk of each dim.
 
-    python scripts/diagnose_data.py --tasks HalfCheetah --kinds medium-replay medium expert medium-expert \
+    python studies/diagnose_data.py --tasks HalfCheetah --kinds medium-replay medium expert medium-expert \
         --out results/diagnose_data
 
 An episode is *flipped* when the root's pitch (``qpos[1]`` of the planar walkers' observations, whose qpos

@@ -1,6 +1,6 @@
 """Re-evaluate saved FutureDD/DD agents with planning changed, not training: which part of a failure is planning's?
 
-    python scripts/replan.py --agents runs/figure2/agents/hopper-medium-expert-v1-D2/futuredd/seed0 \
+    python studies/replan.py --agents runs/figure2/agents/hopper-medium-expert-v1-D2/futuredd/seed0 \
         --env pomdp_envs/Hopper-D2-v0 --plan "" plan_latent=sample start_padding=first \
         "start_padding=first,plan_latent=sample" --out results/replan
 
@@ -9,7 +9,7 @@ inference settings (target_return, guidance_weight, sampler, sampling_steps), as
 agent as saved. Every agent plays the same ``--episodes`` episodes (seeds ``--seed`` + i) under every setting.
 Prints a table of normalized scores and episode lengths and writes one JSON per agent and setting under ``--out``.
 
-    python scripts/replan.py --agents ... --env pomdp_envs/Hopper-D2-v0 --plan "" --trace 6
+    python studies/replan.py --agents ... --env pomdp_envs/Hopper-D2-v0 --plan "" --trace 6
 
 ``--trace N`` plays episode ``--seed`` alone for N steps instead, step by step: each action, the observation the
 plan put next (the plan's row after the current one) and the one that came, and the largest gap between them

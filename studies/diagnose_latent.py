@@ -1,8 +1,8 @@
 """Is a FutureDD agent's future latent collapsed, or does the prior fall short of the encoder?
 
-    python scripts/diagnose_latent.py --model runs/futuredd-model --dataset pomdp/hopper/medium-v0 \
+    python studies/diagnose_latent.py --model runs/futuredd-model --dataset pomdp/hopper/medium-v0 \
         --env pomdp_envs/Hopper-D2-v0
-    python scripts/diagnose_latent.py --train-steps 2000 --set beta=0.001 --save runs/beta0001 \
+    python studies/diagnose_latent.py --train-steps 2000 --set beta=0.001 --save runs/beta0001 \
         --dataset pomdp/hopper/medium-v0 --env pomdp_envs/Hopper-D2-v0 --episodes 5
 
 Prints the statistics of ``futuredd_agent.diagnostics.latent_diagnostics`` (see
