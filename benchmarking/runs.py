@@ -333,8 +333,8 @@ def prune_checkpoint_dirs(results_dir: str | Path) -> None:
 
 
 #: Folders of a checkout that hold what runs write, not code: their changes do not make a commit ``-dirty``
-#: (a sweep rewrites ``results/<out>/table.md`` while its next runs train).
-OUTPUT_DIRS = ("results", "pretrained")
+#: (a sweep rewrites ``results/<out>/table.md`` while its next runs train; the studies write to studies/results).
+OUTPUT_DIRS = ("results", "studies/results", "pretrained")
 
 
 def git_commit(root: str | Path = REPO_ROOT) -> str | None:

@@ -1,8 +1,8 @@
 """The Figure-2 benchmark: methods x datasets x seeds, each run its own JSON.
 
     python scripts/benchmark.py --tasks Hopper --kinds medium-replay medium medium-expert \\
-        --methods futuredd dd futuredd_wor td3bc --seeds 0 1 2 --steps 1000 --out results/figure2_cpu
-    python scripts/benchmark.py --out results/figure2_cpu --report-only
+        --methods futuredd dd futuredd_wor td3bc --seeds 0 1 2 --steps 1000 --out runs/benchmark
+    python scripts/benchmark.py --out runs/benchmark --report-only
     python scripts/benchmark.py ... --backend ray --ray-address auto   # on a Ray cluster
 
 Finished runs (their JSON exists) are skipped, so an interrupted sweep resumes

@@ -1,7 +1,7 @@
 """Runs compared cell by cell: is a change (a config override, a new preset) better, or one method than another?
 
-    python scripts/compare_runs.py results/figure2 results/normalizer_study --out results/normalizer_study/compare.md
-    python scripts/compare_runs.py results/unet_study --methods dd futuredd --seeds 1 2 3 4
+    python scripts/compare_runs.py results/figure2 runs/benchmark --out runs/benchmark/compare.md
+    python scripts/compare_runs.py results/figure2 --methods dd futuredd --seeds 1 2 3 4
 
 A cell is a dataset row and a method; the runs of folder B are set against folder A's runs of the same row, method
 and steps, whatever config overrides either has (so ``results/figure2``'s DD, with none, meets

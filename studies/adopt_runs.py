@@ -1,7 +1,7 @@
 """After a preset changes: move the grid's runs it no longer gives out of the way, and adopt the study runs it gives.
 
-    python studies/adopt_runs.py results/figure2 --retire-to results/figure2_grid \
-        --adopt results/unet_study --seeds 1 2 3 4
+    python studies/adopt_runs.py results/figure2 --retire-to studies/results/figure2_grid \
+        --adopt studies/results/unet_study --seeds 1 2 3 4
 
 A diffusion run in the grid whose recorded config its preset no longer gives (``benchmarking.runs.preset_drift``)
 moves to the same path under ``--retire-to``. A run of an ``--adopt`` folder trained with config overrides that

@@ -2,7 +2,7 @@
 normalizer gives the bulk of each dim.
 
     python studies/diagnose_data.py --tasks HalfCheetah --kinds medium-replay medium expert medium-expert \
-        --out results/diagnose_data
+        --out studies/results/diagnose_data
 
 An episode is *flipped* when the root's pitch (``qpos[1]`` of the planar walkers' observations, whose qpos
 leaves out the root's x) passes ``--flip-angle`` radians at any step. A dim's *spread* under a normalizer is the

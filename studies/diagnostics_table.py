@@ -2,8 +2,8 @@
 mean of each plan's errors and of KL(q || prior), so that the latent study's plan-error tables come from a project
 script rather than a one-off aggregation.
 
-    python studies/diagnostics_table.py results/figure2_diagnostics/walker2d-medium-D2_*.json
-    python studies/diagnostics_table.py results/prior_refit/diagnostics/*.json --out table.md \
+    python studies/diagnostics_table.py studies/results/figure2_diagnostics/walker2d-medium-D2_*.json
+    python studies/diagnostics_table.py studies/results/prior_refit/diagnostics/*.json --out table.md \
         --json summary.json
 
 Reports group by what made them: the dataset, the env, its mask, the number of windows and the agent's whole

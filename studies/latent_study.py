@@ -1,9 +1,9 @@
 """The latent study: which mechanisms make FutureDD's future latent help, against Decision Diffuser.
 
-    python studies/latent_study.py --steps 10000 --seeds 0 1 2 3 4 --out results/latent_study
+    python studies/latent_study.py --steps 10000 --seeds 0 1 2 3 4 --out studies/results/latent_study
     python studies/latent_study.py --configs dd fdd_obs --kinds medium-expert --seeds 0 --steps 4000 \\
-        --out results/latent_pilot                                  # a scaled-down pilot
-    python studies/latent_study.py --out results/latent_study --report-only
+        --out studies/results/latent_pilot                          # a scaled-down pilot
+    python studies/latent_study.py --out studies/results/latent_study --report-only
 
 Each configuration (``CONFIGS``: a method and FutureDD config overrides, one
 source of truth) is trained on each dataset with each seed through the
@@ -210,7 +210,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--steps", type=int, default=10_000, help="gradient steps per run")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per run")
-    parser.add_argument("--out", default="results/latent_study")
+    parser.add_argument("--out", default="studies/results/latent_study")
     parser.add_argument("--agents", default="runs/latent_study/agents", help="where the trained agents go")
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--workers", type=positive_int, default=2)

@@ -1,7 +1,7 @@
 """Fit a finished FutureDD run's prior afresh on its frozen encoder, and evaluate it as a run of its own.
 
-    python studies/refit_prior.py results/latent_skip/walker2d-medium-D2/futuredd[...]/seed*.json \
-        --set prior_history=3 --steps 3000 --out results/prior_refit
+    python studies/refit_prior.py studies/results/latent_skip/walker2d-medium-D2/futuredd[...]/seed*.json \
+        --set prior_history=3 --steps 3000 --out studies/results/prior_refit
 
 Each run's saved agent (its JSON's ``model_dir``: run it with ``--save-agents``) keeps its encoder, U-Net and
 inverse dynamics; a new prior with the ``--set`` fields (the prior's only: ``futuredd_agent.config.PRIOR_FIELDS``)
@@ -28,7 +28,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("runs", type=Path, nargs="+", help="the finished runs' JSONs")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="the new prior's fields")
     parser.add_argument("--steps", type=int, default=3000, help="the refit's gradient steps")
-    parser.add_argument("--out", default="results/prior_refit", help="results directory (one JSON per run)")
+    parser.add_argument("--out", default="studies/results/prior_refit", help="results directory (one JSON per run)")
     parser.add_argument("--save-agents", default=None, help="keep each refit agent under <folder>/<run id>")
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")

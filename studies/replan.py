@@ -2,7 +2,7 @@
 
     python studies/replan.py --agents runs/figure2/agents/hopper-medium-expert-v1-D2/futuredd/seed0 \
         --env pomdp_envs/Hopper-D2-v0 --plan "" plan_latent=sample start_padding=first \
-        "start_padding=first,plan_latent=sample" --out results/replan
+        "start_padding=first,plan_latent=sample" --out studies/results/replan
 
 Each ``--plan`` item is one setting: config fields that act at planning (``PLANNING_FIELDS``) or the agent's
 inference settings (target_return, guidance_weight, sampler, sampling_steps), as key=value pairs; "" is the

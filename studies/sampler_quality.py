@@ -1,8 +1,8 @@
 """What each planning sampler costs in score: one trained agent per method and seed, evaluated with every sampler
 on the same episode seeds.
 
-    python studies/sampler_quality.py --steps 4000 --seeds 0 1 2 --out results/sampler_quality
-    python studies/sampler_quality.py --out results/sampler_quality --report-only
+    python studies/sampler_quality.py --steps 4000 --seeds 0 1 2 --out studies/results/sampler_quality
+    python studies/sampler_quality.py --out studies/results/sampler_quality --report-only
 
 Training goes through the benchmark (``benchmarking.run_sweep``): each (method, seed) run trains once, is
 evaluated with DDPM over all K steps (the benchmark's JSON, under ``--out``), and saves its agent under
@@ -120,7 +120,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=4000, help="gradient steps per agent")
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--out", default="results/sampler_quality")
+    parser.add_argument("--out", default="studies/results/sampler_quality")
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--agents", default="runs/sampler_quality/agents", help="where the trained agents go")
     parser.add_argument("--workers", type=positive_int, default=2)

@@ -1,10 +1,10 @@
 """Tune the planner's inference settings (guidance weight, target return) on saved agents, the same way for every
 method, on validation episodes; then re-evaluate every run at its method's chosen setting on the test episodes.
 
-    python studies/tune_guidance.py --results results/latent_study --agents runs/latent_study/agents \\
-        --configs dd futuredd --kinds medium-expert --seeds 0 1 --out results/guidance_tuning
-    python studies/tune_guidance.py ... --apply results/latent_study_tuned     # then the tuned table:
-    python studies/latent_study.py --out results/latent_study_tuned --report-only
+    python studies/tune_guidance.py --results studies/results/latent_study --agents runs/latent_study/agents \\
+        --configs dd futuredd --kinds medium-expert --seeds 0 1 --out studies/results/guidance_tuning
+    python studies/tune_guidance.py ... --apply studies/results/latent_study_tuned     # then the tuned table:
+    python studies/latent_study.py --out studies/results/latent_study_tuned --report-only
 
 Neither setting enters training (``target_return`` is the data's best
 return-to-go unless set, ``guidance_weight`` only weighs the two denoiser
@@ -146,7 +146,7 @@ def table_text(table, best) -> str:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
-    parser.add_argument("--results", default="results/latent_study", help="the study's run JSONs")
+    parser.add_argument("--results", default="studies/results/latent_study", help="the study's run JSONs")
     parser.add_argument("--agents", default="runs/latent_study/agents", help="the study's saved agents")
     parser.add_argument("--configs", nargs="+", default=["dd", "futuredd"], choices=list(CONFIGS))
     parser.add_argument("--kinds", nargs="+", default=["medium-replay", "medium", "medium-expert"])
@@ -154,7 +154,7 @@ def main(argv=None) -> None:
     parser.add_argument("--weights", nargs="+", type=float, default=[1.2, 1.6, 2.0])
     parser.add_argument("--targets", nargs="+", type=float, default=[0.8, 1.0])
     parser.add_argument("--episodes", type=int, default=5, help="validation episodes per agent and setting")
-    parser.add_argument("--out", default="results/guidance_tuning")
+    parser.add_argument("--out", default="studies/results/guidance_tuning")
     parser.add_argument("--apply", default=None, help="re-evaluate every run at its chosen setting, into here")
     parser.add_argument("--root", default=None, help="Minari datasets root")
     parser.add_argument("--workers", type=positive_int, default=1)

@@ -1,7 +1,7 @@
 """Whether a temporal U-Net can carry eps through its stages: each net is trained at the last diffusion step, where
 x_k is all noise and eps is x_k itself, on white noise of a task's channel count, and its per-channel error reported.
 
-    python studies/unet_capacity.py --out results/unet_capacity
+    python studies/unet_capacity.py --out studies/results/unet_capacity
     python studies/unet_capacity.py --channels 17 --widths 32 --steps 300   # a quick look
 
 A channel a net cannot pass shows an error near 1 (that of predicting 0). No dataset is read: this tests the
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--threads", type=positive_int, default=1)
-    parser.add_argument("--out", type=Path, default=Path("results/unet_capacity"))
+    parser.add_argument("--out", type=Path, default=Path("studies/results/unet_capacity"))
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     for channels in args.channels:

@@ -380,13 +380,16 @@ def test_a_commit_is_dirty_for_changed_code_not_for_changed_results(tmp_path):
                               check=True, timeout=60, capture_output=True, text=True).stdout.strip()
 
     git("init", "-q")
-    (tmp_path / "results").mkdir()
+    tables = [tmp_path / "results" / "table.md", tmp_path / "studies" / "results" / "table.md"]
     (tmp_path / "code.py").write_text("a = 1\n")
-    (tmp_path / "results" / "table.md").write_text("| a |\n")
+    for table in tables:
+        table.parent.mkdir(parents=True)
+        table.write_text("| a |\n")
     git("add", "-A")
     git("commit", "-q", "-m", "first")
     head = git("rev-parse", "HEAD")
-    (tmp_path / "results" / "table.md").write_text("| b |\n")  # a sweep re-rendered its table
+    for table in tables:
+        table.write_text("| b |\n")  # a sweep re-rendered its table
     assert git_commit(tmp_path) == head
     (tmp_path / "code.py").write_text("a = 2\n")
     assert git_commit(tmp_path) == f"{head}-dirty"
