@@ -9,18 +9,11 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from pomdp_envs.ids import env_id
 from pomdp_envs.masks import PRESETS
 from pomdp_envs.tasks import BASE_TASKS
 
-NAMESPACE = "pomdp_envs"
 ENTRY_POINT = "pomdp_envs.tasks:make_pomdp_env"
-VERSION = 0
-
-
-def env_id(task: str, preset: str | None = None) -> str:
-    """The id of a base task with a preset mask, or its configurable id."""
-    middle = f"{task}-{preset}" if preset else task
-    return f"{NAMESPACE}/{middle}-v{VERSION}"
 
 
 def registered_ids() -> list[tuple[str, str, str]]:

@@ -15,6 +15,7 @@ from typing import Any
 import gymnasium as gym
 
 from pomdp_envs.corruptions import ObservationCorruption
+from pomdp_envs.ids import env_id
 from pomdp_envs.layouts import (
     ObservationLayout,
     ant_maze_layout,
@@ -188,8 +189,6 @@ def make_pomdp_env(
     kwargs): such an id takes no ``mask``, which would contradict its name.
     """
     if preset is not None and mask is not None:
-        from pomdp_envs.registry import env_id  # the registry imports this module
-
         raise ValueError(f"{env_id(task, preset)} fixes the mask {preset}; for mask={mask!r}, make the configurable "
                          f"id {env_id(task)}")
     mask = preset or mask or "F"
