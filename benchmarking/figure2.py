@@ -1,4 +1,4 @@
-"""Issue 12's Figure-2 grid, the one place its methods, budgets and seeds are written down.
+"""The Figure-2 grid, the one place its methods, budgets and seeds are written down.
 
 Seed-major, in one list that one sweep runs: a sweep cut off early has every cell with fewer seeds, and no
 worker waits for a slower run of another group to finish before the next group starts.

@@ -20,7 +20,7 @@ from offline_data.safe_io import atomic_path
 
 #: The paper's row order within an env.
 KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2, "online": 3}
-#: The tasks' order in issue 12's table (others after them, by name).
+#: The tasks' order in the Figure-2 table (others after them, by name).
 TASK_ORDER = {"Hopper": 0, "Walker2d": 1, "HalfCheetah": 2}
 
 
@@ -229,8 +229,8 @@ def markdown_table(records: list[dict]) -> str:
 
 def latent_table(records: list[dict]) -> str | None:
     """Each latent method's KL(q || N(0, I)) at the end of training (``train_losses.kl_standard``), by the score
-    table's rows and columns: near 0, the latent collapsed. None where no run recorded one (runs before
-    2026-12-19, and DD and the baselines, which have no latent)."""
+    table's rows and columns: near 0, the latent collapsed. None where no run recorded one (runs written
+    before the KL was recorded, and DD and the baselines, which have no latent)."""
     kls: dict[tuple[str, str], list[float]] = defaultdict(list)
     for record in records:
         kl = (record.get("train_losses") or {}).get("kl_standard")

@@ -363,8 +363,8 @@ RECORDED_PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "stable-baselines3
 
 
 def machine(torch_threads: int) -> dict[str, Any]:
-    """Where a run ran. ``cpu_capability`` (torch's SIMD level, AVX2 or AVX512) is recorded because an AVX2 machine
-    collected other datasets than earlier machines from the same packages; the cause is not yet pinned down."""
+    """Where a run ran. ``cpu_capability`` (torch's SIMD level, AVX2 or AVX512) is recorded because the same packages
+    have collected other datasets on an AVX2 CPU than on AVX512 ones, for a cause not yet known."""
     import torch
 
     return {"host": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
@@ -373,8 +373,8 @@ def machine(torch_threads: int) -> dict[str, Any]:
 
 
 def boot_id() -> str | None:
-    """This boot's id (Linux), so that a sweep prices runs by this machine's own: the host name is the same on
-    every session's machine here. None where the kernel does not give one."""
+    """This boot's id (Linux), so that a sweep prices runs by this machine's own: containers and cloud machines
+    can share one host name. None where the kernel does not give one."""
     try:
         return Path("/proc/sys/kernel/random/boot_id").read_text().strip() or None
     except OSError:

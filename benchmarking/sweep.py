@@ -127,8 +127,8 @@ def run_sweep(specs: Sequence[RunSpec], results_dir: str | Path, datasets_root: 
 
 
 def finish_time(text: str, now: float | None = None) -> float:
-    """``HH:MM`` (the machine's local time: today or, once past, tomorrow; at most 12 hours ahead, as a session's
-    end is) or an ISO date and time, as epoch seconds. ``now``: epoch seconds (default: the clock). Hours ahead
+    """``HH:MM`` (the machine's local time: today or, once past, tomorrow; at most 12 hours ahead) or an ISO
+    date and time, as epoch seconds. ``now``: epoch seconds (default: the clock). Hours ahead
     are counted on epoch seconds, so a change to or from summer time between now and then counts as it is."""
     try:
         clock = datetime.strptime(text, "%H:%M").time()
@@ -184,8 +184,8 @@ def _sweep_and_report(specs: Sequence[RunSpec], results_dir: str | Path, dataset
     return 1 if outcome.failed else 0
 
 
-#: ``expected_seconds`` prices a run by this boot's runs where it has some, else by the last RECENT_HOURS' (a new
-#: session is a new machine, of another speed and load), times SAFETY.
+#: ``expected_seconds`` prices a run by this boot's runs where it has some, else by the last RECENT_HOURS' (after a
+#: reboot the machine may be another, of another speed and load), times SAFETY.
 RECENT_HOURS = 12.0
 SAFETY = 1.25
 

@@ -75,7 +75,7 @@ class WithoutStepInfo(gym.Wrapper):
 
 def make_vector_env(env_id: str, num_envs: int, mode: str = "sync",
                     max_episode_steps: int | None = None) -> gym.vector.VectorEnv:
-    """``mode`` "sync" was faster than "async" on the 2-core machine this was written on (README).
+    """``mode`` "sync" by default: faster than "async", whose worker processes cost more than they save on 2 cores.
     ``max_episode_steps`` overrides the env's time limit (short episodes for tests)."""
     limit = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, disable_env_checker=True,

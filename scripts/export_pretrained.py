@@ -42,10 +42,10 @@ def best_runs(records: list[dict], kinds, methods, masks=("D2",)) -> dict[str, t
 def export(records: list[dict], agents: Path, out: Path, kinds, methods, allow_missing: bool = False,
            masks=("D2",), results: str | None = None) -> list[dict]:
     """Export each cell's best seed into ``out``. An export already there of the same run (id, commit and score)
-    is kept when its agent is no longer saved (``agents`` is a scratch folder a session may lose; ``out`` is
-    committed), so a sweep that spans sessions can export as its runs land. A cell whose best run is neither saved
-    nor exported is an error, or with ``allow_missing`` keeps its earlier export, marked ``superseded_by`` the
-    best run, and is named in README.md; nothing is written before the error."""
+    is kept when its agent is no longer saved (``agents`` is a scratch folder that may be lost; ``out`` is
+    committed), so a sweep that spans machines or restarts can export as its runs land. A cell whose best run is
+    neither saved nor exported is an error, or with ``allow_missing`` keeps its earlier export, marked
+    ``superseded_by`` the best run, and is named in README.md; nothing is written before the error."""
     from futuredd_agent import FutureDD
 
     shipped = {item["name"]: item for item in read_index(out)}

@@ -1,4 +1,4 @@
-"""Issue 12's Figure-2 sweep, the grid of ``benchmarking.figure2`` (its methods, budgets and seeds), in one
+"""The Figure-2 sweep, the grid of ``benchmarking.figure2`` (its methods, budgets and seeds), in one
 seed-major sweep.
 
     nohup python scripts/figure2_sweep.py --save-agents runs/figure2/agents > figure2.log 2>&1 &

@@ -1,4 +1,4 @@
-"""A prepared check for a CUDA machine: the paper preset end to end on the GPU, figures to JSON.
+"""A check for a CUDA machine: the paper preset end to end on the GPU, figures to JSON.
 
     python scripts/gpu_check.py --out runs/gpu_check.json            # about two minutes on one GPU
     python scripts/gpu_check.py --device cpu --config cpu --seconds 2   # the same path on the CPU (a smoke run)
