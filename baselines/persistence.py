@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from futuredd_agent.version import __version__
 from offline_data.safe_io import atomic_path
 from offline_data.torch_state import restore_sb3_state, sb3_state
 from rl_common.models import (
@@ -44,19 +45,13 @@ def save_baseline(model, path: str | Path, extra: dict[str, Any]) -> None:
         "num_timesteps": int(model.num_timesteps),
         "observation_space": box_to_dict(model.observation_space),
         "action_space": box_to_dict(model.action_space),
-        "versions": versions(_package_version()),
+        "versions": versions(__version__),
         **extra,
     }
     with atomic_path(path) as tmp:
         tmp.mkdir()
         write_tensors(tmp / WEIGHTS, model.policy.state_dict())
         (tmp / BASELINE_JSON).write_text(json.dumps(meta, indent=2))
-
-
-def _package_version() -> str:
-    from futuredd_agent import __version__
-
-    return __version__
 
 
 def read_baseline(path: str | Path, expected_class: str | None = None,

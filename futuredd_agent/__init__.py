@@ -5,11 +5,10 @@
     action, state = agent.predict(obs, state=state, episode_start=episode_start)
 """
 
-__version__ = "0.1.0"
-
 from futuredd_agent.agent import DecisionDiffuser, FutureDD, FutureDDWithoutReturn  # noqa: E402
 from futuredd_agent.config import PRESETS, VARIANTS, FutureDDConfig, make_config  # noqa: E402
 from futuredd_agent.data import Episodes  # noqa: E402
+from futuredd_agent.version import __version__  # noqa: E402
 
-__all__ = ["DecisionDiffuser", "Episodes", "FutureDD", "FutureDDConfig", "FutureDDWithoutReturn", "PRESETS",
-           "VARIANTS", "make_config"]
+__all__ = ["__version__", "DecisionDiffuser", "Episodes", "FutureDD", "FutureDDConfig", "FutureDDWithoutReturn",
+           "PRESETS", "VARIANTS", "make_config"]

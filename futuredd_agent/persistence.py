@@ -13,6 +13,7 @@ import gymnasium as gym
 import torch
 
 from futuredd_agent.data import normalizer_from_dict
+from futuredd_agent.version import __version__
 from offline_data.safe_io import atomic_path
 from rl_common.models import (
     WEIGHTS,
@@ -38,8 +39,6 @@ register_saved_kind(AGENT_JSON, "a FutureDD agent")
 
 def agent_json(agent) -> dict[str, Any]:
     """Everything of ``agent`` but its weights."""
-    from futuredd_agent import __version__
-
     return {
         "format_version": FORMAT_VERSION,
         "variant": agent.variant,

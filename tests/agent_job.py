@@ -30,10 +30,10 @@ TINY = dict(horizon=8, history=2, future_length=4, unet_dim=8, unet_mults=(1, 2)
 CHECKPOINT_EVERY = 5
 
 
-def tiny_agent(seed: int = 0, variant: str = "futuredd", **overrides) -> FutureDD:
+def tiny_agent(seed: int = 0, variant: str = "futuredd", cls: type[FutureDD] = FutureDD, **overrides) -> FutureDD:
     env = gym.make("pomdp_envs/Hopper-D2-v0")
     mask = env.get_wrapper_attr("observation_mask")
-    agent = FutureDD(env.observation_space, env.action_space, config="cpu", variant=variant, seed=seed,
+    agent = cls(env.observation_space, env.action_space, config="cpu", variant=variant, seed=seed,
                      mask=mask, **{**TINY, **overrides})
     agent.default_checkpoint_every = CHECKPOINT_EVERY  # learn's interval when a test gives none
     return agent

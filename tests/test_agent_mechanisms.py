@@ -6,10 +6,11 @@ import pytest
 import torch
 
 from benchmarking import evaluate
-from futuredd_agent import FutureDD, make_config
+from futuredd_agent import FutureDD
 from futuredd_agent.data import LimitsNormalizer, WindowSampler
-from futuredd_agent.model import FutureDDModel
+from futuredd_agent.experimental import StudyFutureDD, StudyModel, make_study_config
 from futuredd_agent.nets.future import FutureEncoder
+from futuredd_agent.samplers import DDIM
 from tests.agent_job import TINY, tiny_agent, tiny_episodes
 
 # ------------------------------------------------------------------ the banded encoder
@@ -66,9 +67,9 @@ def test_padding_tokens_are_out_of_the_attention():
 
 
 # -------------------------------------------------------------- losses and gradients
-def _tiny(**overrides) -> FutureDD:
+def _tiny(**overrides) -> StudyFutureDD:
     env = gym.make("pomdp_envs/Hopper-D2-v0")
-    return FutureDD(env.observation_space, env.action_space, config="cpu", seed=0,
+    return StudyFutureDD(env.observation_space, env.action_space, config="cpu", seed=0,
                     mask=env.get_wrapper_attr("observation_mask"), **{**TINY, **overrides})
 
 
@@ -173,21 +174,21 @@ def test_latent_loss_weight_splits_the_diffusion_loss_into_observations_and_z(we
 
 def test_bad_mechanism_settings_are_clear_errors():
     with pytest.raises(ValueError, match="latent_inpaint must be"):
-        make_config("cpu", latent_inpaint="z")
+        make_study_config("cpu", latent_inpaint="z")
     with pytest.raises(ValueError, match="need latent_inpaint='full'"):
-        make_config("cpu", latent_inpaint="obs", select_samples=8)
+        make_study_config("cpu", latent_inpaint="obs", select_samples=8)
     with pytest.raises(ValueError, match="prior_history_prob"):
-        make_config("cpu", prior_history_prob=1.5)
+        make_study_config("cpu", prior_history_prob=1.5)
     with pytest.raises(ValueError, match="latent_loss_weight"):
-        make_config("cpu", latent_loss_weight=-1.0)
-    dd = make_config("cpu", variant="dd", latent_inpaint="obs")  # no latent: nothing to conflict with
+        make_study_config("cpu", latent_loss_weight=-1.0)
+    dd = make_study_config("cpu", variant="dd", latent_inpaint="obs")  # no latent: nothing to conflict with
     assert dd.latent_dim == 0 and dd.latent_inpaint == "obs"
 
 
 def test_a_deeper_prior_has_more_hidden_layers():
     """``prior_layers`` hidden layers before the head."""
     def hidden_layers(depth):
-        prior = FutureDDModel(5, 2, make_config("cpu", prior_layers=depth)).prior
+        prior = StudyModel(5, 2, make_study_config("cpu", prior_layers=depth)).prior
         return sum(isinstance(m, torch.nn.Linear) for m in prior.embed)
     assert hidden_layers(3) == 3 and hidden_layers(1) == 1
 
@@ -208,7 +209,7 @@ def test_without_inverse_latent_the_inverse_dynamics_ignores_z_and_puts_no_gradi
 def test_inverse_history_sees_exactly_the_k_observations_before_row_t(latent_dim):
     torch.manual_seed(0)
     k, h = 2, 8
-    model = FutureDDModel(5, 2, make_config("cpu", **{**TINY, "history": 4, "horizon": h},
+    model = StudyModel(5, 2, make_study_config("cpu", **{**TINY, "history": 4, "horizon": h},
                                             latent_dim=latent_dim, inverse_history=k))
     states = torch.randn(1, h, model.state_dim)
     valid = torch.ones(1, h, dtype=torch.bool)
@@ -230,12 +231,12 @@ def test_inverse_history_sees_exactly_the_k_observations_before_row_t(latent_dim
 
 def test_planning_gives_inverse_history_the_envs_own_past_observations():
     torch.manual_seed(0)
-    cfg = make_config("cpu", **{**TINY, "history": 3, "horizon": 8}, inverse_history=2, inverse_latent=False)
-    model = FutureDDModel(5, 2, cfg).eval()
+    cfg = make_study_config("cpu", **{**TINY, "history": 3, "horizon": 8}, inverse_history=2, inverse_latent=False)
+    model = StudyModel(5, 2, cfg).eval()
     history = torch.randn(2, 3, model.state_dim)
     lengths = torch.tensor([1, 3])
     g = torch.Generator().manual_seed(0)
-    actions, x0 = model.plan(history, lengths, 0.5, 1.2, lambda shape: torch.randn(shape, generator=g), "ddim", 2)
+    actions, x0 = model.plan(history, lengths, 0.5, 1.2, lambda shape: torch.randn(shape, generator=g), DDIM(2))
     torch.testing.assert_close(x0[1, :3, :5], history[1, :, :5])  # the history rows are the env's observations
     with torch.no_grad():
         for env, length in enumerate(lengths.tolist()):
@@ -250,7 +251,7 @@ def test_planning_gives_inverse_history_the_envs_own_past_observations():
 
 def test_inverse_history_beyond_the_planning_history_is_a_clear_error():
     with pytest.raises(ValueError, match="inverse_history < history"):
-        make_config("cpu", history=4, inverse_history=4)
+        make_study_config("cpu", history=4, inverse_history=4)
 
 
 # ---------------------------------------------------------------------------- planning
@@ -262,7 +263,7 @@ def trained():
 
 
 def test_sample_and_select_keeps_the_sample_with_the_highest_head_value():
-    model = FutureDDModel(5, 2, make_config("cpu", **TINY, select_samples=16)).eval()
+    model = StudyModel(5, 2, make_study_config("cpu", **TINY, select_samples=16)).eval()
     model.return_head.forward = lambda obs, z: z[..., 0] - (z[..., 1] - 0.3) ** 2
     g = torch.Generator().manual_seed(0)
     drawn = {}
@@ -273,7 +274,7 @@ def test_sample_and_select_keeps_the_sample_with_the_highest_head_value():
 
     obs = torch.randn(4, 5)
     with torch.no_grad():
-        z = model.latent(obs, 0.5, draw)
+        z = model.planning_latent(obs, 0.5, draw, sample=False)
         mu, log_std = model.prior(obs, torch.full((4, 1), 0.5))
     samples = mu[:, None] + log_std.exp()[:, None] * drawn["noise"]
     scores = samples[..., 0] - (samples[..., 1] - 0.3) ** 2
@@ -313,14 +314,15 @@ def test_warm_start_plans_the_first_step_in_full_then_k_steps_from_the_previous_
     calls = _unet_calls(agent, monkeypatch)
     obs = np.zeros((2, agent.observation_space.shape[0]))
     _, state = agent.predict(obs, sampler="warm", sampling_steps=2)
-    assert len(calls) == agent.config.ddim_steps  # warm_first="ddim"
+    first_steps = agent.make_sampler("warm", 2).first.steps
+    assert len(calls) == first_steps  # an episode's first step plans with DDIM
     assert np.all(state.calls == 1) and np.abs(state.plans).sum() > 0
     calls.clear()
     _, state2 = agent.predict(obs, state=state, sampler="warm", sampling_steps=2)
     assert len(calls) == 2
     calls.clear()
     _, state3 = agent.predict(obs, state=state2, episode_start=[True, False], sampler="warm", sampling_steps=2)
-    assert sorted(calls) == [2] * agent.config.ddim_steps + [2, 2]  # env 0 restarts in full, env 1 stays warm
+    assert sorted(calls) == [2] * first_steps + [2, 2]  # env 0 restarts in full, env 1 stays warm
     c = agent.config.history
     assert list(state3.calls) == [1, 3] and list(state3.lengths) == ([c, c] if agent.config.start_padding == "first"
                                                                      else [1, 2])
@@ -376,7 +378,7 @@ def test_an_old_two_part_state_is_a_clear_error(trained):
 # ------------------------------------------------------------------ per-episode noise
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim", "warm"])
 def test_an_envs_plans_do_not_depend_on_the_rest_of_the_batch(trained, sampler):
-    dim, steps = trained.observation_space.shape[0], trained.config.sampling_steps_of(sampler)
+    dim, steps = trained.observation_space.shape[0], trained.make_sampler(sampler, None).steps
     observations = np.random.default_rng(0).normal(size=(6, 3, dim))
     alone = batch = None
     for t, obs in enumerate(observations):  # past the history length, and warm from the second step on
@@ -396,7 +398,7 @@ def test_futuredd_scores_do_not_depend_on_the_number_of_envs(trained, sampler):
     episodes a step or two longer or shorter: their batch independence is checked per plan, above.)
     """
     trained.sampler = sampler
-    trained.sampling_steps = trained.config.sampling_steps_of(sampler)
+    trained.sampling_steps = trained.make_sampler(sampler, None).steps
 
     def run(n_envs):
         return evaluate(trained, "pomdp_envs/Hopper-D2-v0", n_episodes=10, seed=3, n_envs=n_envs,

@@ -14,10 +14,8 @@ EXPERIMENTAL = "futuredd_agent.experimental"
 OUTSIDE = {"scripts", "studies", "tests", "conftest",
            *(path.stem for folder in ("scripts", "studies") for path in (REPO / folder).glob("*.py"))}
 
-#: Known arrows the refactoring under way in futuredd_agent/ and baselines/ removes; none may be added.
-ALLOWED = {
-    ("futuredd_agent.checkpoint", "futuredd_agent"),  # reads __version__ from the package that imports it
-}
+#: Known exceptions to the rules; none.
+ALLOWED: set[tuple[str, str]] = set()
 
 
 def library_modules() -> dict[str, Path]:

@@ -7,20 +7,24 @@ import numpy as np
 import pytest
 import torch
 
-from futuredd_agent import make_config
-from futuredd_agent.config import PRIOR_FIELDS
 from futuredd_agent.data import WindowSampler, episodes_from
-from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
-from futuredd_agent.model import FutureDDModel
-from tests.agent_job import TINY, tiny_agent, tiny_episodes
+from futuredd_agent.experimental import PRIOR_FIELDS, StudyFutureDD, StudyModel
+from futuredd_agent.experimental import make_study_config as make_config
+from futuredd_agent.experimental.diagnostics import latent_diagnostics, planning_diagnostics
+from tests.agent_job import TINY, tiny_episodes
+from tests.agent_job import tiny_agent as _tiny_agent
 
 WIDE = {**TINY, "history": 4, "horizon": 8}
+
+
+def tiny_agent(**kwargs) -> StudyFutureDD:
+    return _tiny_agent(cls=StudyFutureDD, **kwargs)
 
 
 def test_the_prior_reads_exactly_row_t_and_the_k_rows_before_it():
     torch.manual_seed(0)
     k, h = 2, 8
-    model = FutureDDModel(5, 2, make_config("cpu", **WIDE, prior_history=k))
+    model = StudyModel(5, 2, make_config("cpu", **WIDE, prior_history=k))
     batch = {"obs": torch.randn(1, h, 5), "obs_before": torch.randn(1, k, 5), "row_returns": torch.rand(1, h),
              "row_valid": torch.ones(1, h, dtype=bool), "row_padding": torch.zeros(1, h, dtype=bool)}
     base = model.window_prior(batch)[0]
@@ -42,7 +46,7 @@ def test_the_sampler_gives_each_window_the_k_observations_before_it():
     config = make_config("cpu", **WIDE, prior_history=k)
     episodes = episodes_from(tiny_episodes())
     identity = SimpleNamespace(normalize=lambda x: x)
-    sampler = WindowSampler(episodes, config, identity, identity)
+    sampler = WindowSampler(episodes, config, identity, identity, past=config.prior_history)
     rng = np.random.default_rng(0)
     batch = sampler.sample(256, np.random.default_rng(0))
     episode, t0 = sampler.starts[rng.integers(len(sampler.starts), size=256)].T  # the sampler's own draw
@@ -56,7 +60,7 @@ def test_the_sampler_gives_each_window_the_k_observations_before_it():
 
 
 def test_every_real_row_trains_the_prior():
-    model = FutureDDModel(5, 2, make_config("cpu", **WIDE, prior_history=3))
+    model = StudyModel(5, 2, make_config("cpu", **WIDE, prior_history=3))
     padding = torch.zeros(2, 8, dtype=bool)
     padding[1, :2] = True  # window 1 starts two rows before its episode: the padding is the first row, repeated
     valid = torch.ones(2, 8, dtype=bool)
@@ -66,7 +70,7 @@ def test_every_real_row_trains_the_prior():
     rows = model.window_prior(batch)[2]
     assert rows[0].tolist() == [True] * 7 + [False]  # rows 0-2 read their past from obs_before
     assert rows[1].tolist() == [False] * 2 + [True] * 6  # the padding rows themselves are no real rows
-    paper = FutureDDModel(5, 2, make_config("cpu", **WIDE))  # without a history the rows are the same
+    paper = StudyModel(5, 2, make_config("cpu", **WIDE))  # without a history the rows are the same
     assert torch.equal(paper.window_prior(batch)[2], valid & ~padding)
 
 
@@ -95,9 +99,9 @@ def test_prior_history_settings_are_clear_errors():
         make_config("cpu", start_padding="none", prior_history=2)
     with pytest.raises(ValueError, match="prior_refit_steps >= 0"):
         make_config("cpu", prior_refit_steps=-1)
-    model = FutureDDModel(5, 2, make_config("cpu", **WIDE, prior_history=2))
+    model = StudyModel(5, 2, make_config("cpu", **WIDE, prior_history=2))
     with pytest.raises(ValueError, match=r"past must be \(\.\.\., 2, 5\)"):
-        model.latent(torch.zeros(3, 5), 0.5, torch.randn)
+        model.planning_latent(torch.zeros(3, 5), 0.5, torch.randn, sample=False)
 
 
 def _weights(network, prior: bool):
@@ -175,12 +179,12 @@ def test_planning_diagnostics_give_the_prior_each_history_rows_true_past(monkeyp
     agent = tiny_agent(**WIDE, prior_history=k)
     agent.learn(tiny_episodes(), total_steps=2, progress_bar=False)
     seen = []
-    latent = agent.ema.latent
-    monkeypatch.setattr(agent.ema, "latent", lambda obs, *a, past=None, **kw: seen.append(past) or latent(
+    latent = agent.ema.planning_latent
+    monkeypatch.setattr(agent.ema, "planning_latent", lambda obs, *a, past=None, **kw: seen.append(past) or latent(
         obs, *a, past=past, **kw))
     planning_diagnostics(agent, tiny_episodes(), n_windows=32, seed=3)
     episodes = agent.masked_episodes(tiny_episodes(), None)
-    sampler = WindowSampler(episodes, agent.config, agent.obs_normalizer, agent.action_normalizer)
+    sampler = agent.window_sampler(episodes)
     episode, t0 = sampler.starts[np.random.default_rng(3).integers(len(sampler.starts), size=32)].T
     assert (t0 > 0).sum() > 10  # most windows start inside their episode, so their first rows' past lies before it
     past = seen[0].reshape(32, k, k, -1).numpy()  # (window, history row, lag, obs)
@@ -201,7 +205,7 @@ def test_an_interrupted_refit_leaves_the_agent_as_it_was(monkeypatch):
         calls.append(1)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return FutureDDModel.prior_kl(agent.ema, *args)
+        return StudyModel.prior_kl(agent.ema, *args)
 
     monkeypatch.setattr(agent.ema, "prior_kl", stop)
     with pytest.raises(KeyboardInterrupt):

@@ -19,9 +19,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from futuredd_agent.data import WindowSampler
+from futuredd_agent.config import FUTURE_OFFSET
 from futuredd_agent.model import first_row_on_padding, masked_mean
 from futuredd_agent.nets.future import gaussian_kl
+from futuredd_agent.samplers import DDPM
 
 
 @torch.no_grad()
@@ -37,8 +38,8 @@ def latent_diagnostics(agent, dataset, n_windows: int = 512, seed: int = 0, mask
     if agent.obs_normalizer is None:
         raise ValueError("the agent is not trained yet: learn() or load() it first")
     episodes = agent.masked_episodes(dataset, mask)
-    model, cfg = agent.ema, agent.config
-    batch = WindowSampler(episodes, cfg, agent.obs_normalizer, agent.action_normalizer).sample(
+    model = agent.ema
+    batch = agent.window_sampler(episodes).sample(
         n_windows, np.random.default_rng(seed), agent.device)
     b = batch["obs"].shape[0]
     mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
@@ -105,8 +106,8 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     if agent.obs_normalizer is None:
         raise ValueError("the agent is not trained yet: learn() or load() it first")
     model, cfg = agent.ema, agent.config
-    batch = WindowSampler(agent.masked_episodes(dataset, mask), cfg, agent.obs_normalizer,
-                          agent.action_normalizer).sample(n_windows, np.random.default_rng(seed), agent.device)
+    batch = agent.window_sampler(agent.masked_episodes(dataset, mask)).sample(
+        n_windows, np.random.default_rng(seed), agent.device)
     obs, valid = batch["obs"], batch["row_valid"]
     b, h, c, obs_dim, device = obs.shape[0], obs.shape[1], cfg.history, model.obs_dim, obs.device
     g = torch.Generator().manual_seed(seed)
@@ -124,7 +125,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     for k in probed_noise_levels(cfg.diffusion_steps):
         steps = torch.full((b,), k, device=device)
         noise = draw(states.shape)
-        x_k = torch.where(model.known(history_rows), states, model.diffusion.q_sample(states, steps, noise))
+        x_k = torch.where(model.inpainted(history_rows), states, model.diffusion.q_sample(states, steps, noise))
         eps = model.unet(x_k * valid[..., None], steps, batch["returns"], torch.ones(b, device=device))
         per_dim = ((eps - noise)[..., :obs_dim] ** 2)[planned_rows].reshape(-1, obs_dim).mean(0)
         obs_eps[str(k)], obs_eps_per_dim[str(k)] = float(per_dim.mean()), per_dim.tolist()
@@ -145,7 +146,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         else:
             plan_noise.append(g.get_state())
         rows = history if history_z is None else torch.cat([history, history_z], dim=-1)
-        actions, x0 = model.plan(rows, lengths, target, agent.guidance_weight, draw, "ddpm", cfg.diffusion_steps)
+        actions, x0 = model.plan(rows, lengths, target, agent.guidance_weight, draw, DDPM(cfg.diffusion_steps))
         return float(((x0[:, c, :obs_dim] - obs[:, c]) ** 2).mean(-1)[has_action].mean()), action_mse(actions), x0
 
     def with_true_dim(x0: torch.Tensor, d: int) -> torch.Tensor:
@@ -155,9 +156,9 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
 
     planned_z = None
     if cfg.uses_latent:
-        past = model.window_past(batch)
-        past = None if past is None else past[:, :c].reshape(b * c, cfg.prior_history, obs_dim)
-        planned_z = model.latent(obs[:, :c].reshape(b * c, obs_dim), target, draw,
+        past = model.window_past(batch) if hasattr(model, "window_past") else None
+        past = None if past is None else past[:, :c].reshape(b * c, model.planning_past, obs_dim)
+        planned_z = model.planning_latent(obs[:, :c].reshape(b * c, obs_dim), target, draw,
                                  sample=cfg.plan_latent == "sample", past=past).reshape(b, c, -1)
         planned_z = first_row_on_padding(planned_z, batch["row_padding"][:, :c])  # one z, as predict repeats it
     next_obs_mse, plan_action_mse, x0 = plan_errors(planned_z)
@@ -174,7 +175,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         "n_windows": n_windows,
     }
     if cfg.uses_latent and cfg.inpaints_latent:
-        past_mu = first_row_on_padding(model.encode(known_when_planning(batch, c, cfg.future_offset))[0],
+        past_mu = first_row_on_padding(model.encode(known_when_planning(batch, c, FUTURE_OFFSET))[0],
                                        batch["row_padding"])
         for name, z in (("plan_with_encoder_z", mu_q), ("plan_with_past_encoder_z", past_mu)):
             result[name] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(z[:, :c])[:2], strict=True))
