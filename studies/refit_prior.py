@@ -19,8 +19,8 @@ from pathlib import Path
 from refit import refit_run
 
 from futuredd_agent.config import parse_overrides
-from rl_common.models import read_json
 from pomdp_envs.cli import HelpFormatter, positive_int
+from rl_common.models import read_json
 
 
 def parse_args(argv=None) -> argparse.Namespace:

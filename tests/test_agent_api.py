@@ -128,7 +128,8 @@ def test_plan_latent_decides_whether_a_deterministic_plan_in_paints_the_priors_m
     first, again = (agent.predict(obs, episode_start=[True])[1].history[0, 0, obs.shape[0]:] for _ in range(2))
     np.testing.assert_array_equal(first, again)  # the episode's seeded stream: reproducible either way
     o = torch.as_tensor(agent.obs_normalizer.normalize(obs[None]))
-    mean = agent.ema.planning_latent(o, agent.target_return, lambda shape: torch.zeros(shape), sample=False)[0].detach().numpy()
+    zeros = lambda shape: torch.zeros(shape)  # noqa: E731
+    mean = agent.ema.planning_latent(o, agent.target_return, zeros, sample=False)[0].detach().numpy()
     assert np.allclose(first, mean) == (plan_latent == "mean")
 
 

@@ -124,7 +124,7 @@ def test_cut_off_training_resumes_exactly(name, tiny_hopper, tmp_path):
     if name == "sac":
         assert resumed.log_ent_coef.item() == straight.log_ent_coef.item() != 0.0
 
-    with pytest.raises(ValueError, match="was made with"):  # another configuration
+    with pytest.raises(ValueError, match="trained with another config|not a TD3BC.s"):  # another configuration
         TD3BC(env.observation_space, env.action_space, alpha=1.0, seed=0).learn(
             data, 40, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", resume=True)
     with pytest.raises(ValueError, match="needs the checkpoint_dir"):
@@ -143,7 +143,7 @@ def test_a_training_state_of_another_dataset_or_a_corrupt_one_is_refused(tiny_ho
 
     bc().learn(data, 4, progress_bar=False, checkpoint_dir=ckpt, checkpoint_every=2)
     same_size = dataclasses.replace(data, rewards=data.rewards + 1.0)  # the step count cannot tell them apart
-    with pytest.raises(ValueError, match="made on another dataset"):
+    with pytest.raises(ValueError, match="trained on another dataset"):
         bc().learn(same_size, 8, progress_bar=False, checkpoint_dir=ckpt, resume=True, checkpoint_every=2)
     for name in ("trainer.json", "trainer.safetensors"):
         corrupt = tmp_path / f"corrupt-{name}"

@@ -320,7 +320,7 @@ def test_a_sweep_cut_mid_training_resumes_the_run_from_its_checkpoint(tiny_hoppe
         run_one(spec, tmp_path / "cut", root)
     monkeypatch.undo()
     checkpoint = spec.checkpoint_path(tmp_path / "cut")
-    assert json.loads((checkpoint / "trainer.json").read_text())["step"] == 2
+    assert json.loads((checkpoint / "trainer.json").read_text())["num_timesteps"] == 2
     clock = checkpoint.with_name(checkpoint.name + ".time.json")
     first = json.loads(clock.read_text())
     assert first["attempts"] == 1 and first["train"] > 0
