@@ -90,3 +90,13 @@ def test_a_generated_table_is_what_its_command_prints(page, command):
                              timeout=300, env=_repo_env())
     assert printed.returncode == 0, printed.stderr[-2000:]
     assert tables[command] == printed.stdout.strip(), f"docs/{page} is stale: paste the output of `{command}`"
+
+
+def test_license_citation_and_changelog():
+    license_text = (REPO / "LICENSE").read_text()
+    assert license_text.startswith("MIT License") and "the FutureDD contributors" in license_text
+    assert 'license = "MIT"' in (REPO / "pyproject.toml").read_text()
+    citation = (REPO / "CITATION.cff").read_text()
+    assert "cff-version: 1.2.0" in citation and "FutureDD: Planning in POMDP with Encoded Future Dynamics" in citation
+    dates = re.findall(r"^## (\d{4}-\d\d-\d\d)$", (REPO / "CHANGELOG.md").read_text(), re.M)
+    assert dates and dates == sorted(dates, reverse=True), "CHANGELOG.md: dated sections, newest first"
