@@ -371,9 +371,8 @@ def test_preset_differences_list_every_field_where_cpu_departs_from_paper():
 def test_the_readme_lists_how_cpu_departs_from_paper_as_the_presets_say():
     from futuredd_agent.config import preset_differences_table
 
-    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-    indented = "\n".join("  " + line for line in preset_differences_table().splitlines())
-    assert indented in readme, "README's cpu-vs-paper table is stale: paste `python -m futuredd_agent`"
+    page = (Path(__file__).resolve().parent.parent / "docs" / "agent.md").read_text()
+    assert preset_differences_table() in page, "docs/agent.md is stale: paste `python -m futuredd_agent`"
     printed = subprocess.run([sys.executable, "-W", "error", "-m", "futuredd_agent"], capture_output=True, text=True,
                              check=True)
     assert printed.stdout.strip() == preset_differences_table() and not printed.stderr

@@ -152,7 +152,7 @@ SENSOR_KEYS = {"touch", "force_torque", "imu", "egocentric_state.act"}
 def _readme_task_table() -> dict[str, tuple[int, int, int]]:
     """(dims, kept by P, kept by V) of each base task, as the README's table of ids states them."""
     rows = {}
-    for line in (Path(__file__).resolve().parent.parent / "README.md").read_text().splitlines():
+    for line in (Path(__file__).resolve().parent.parent / "docs" / "envs.md").read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) == 7 and cells[0] in pomdp_envs.BASE_TASKS:
             rows[cells[0]] = (int(cells[3]), int(cells[4]), int(cells[5]))

@@ -54,7 +54,10 @@ def test_the_readme_user_loop_runs_on_the_saved_agent(smoke_run, monkeypatch):
     cwd, _ = smoke_run
     monkeypatch.chdir(cwd)
     namespace = {}
-    exec(readme_block('FutureDD.load("runs/quickstart/agents/futuredd"'), namespace)  # noqa: S102 - our README
+    block = readme_block("FutureDD.load(")
+    loop = block[block.index("agent = FutureDD.load("):]  # the README's load-and-play half, on the quickstart's agent
+    loop = re.sub(r'FutureDD\.load\("[^"]+"', 'FutureDD.load("runs/quickstart/agents/futuredd"', loop)
+    exec(block[:block.index("env = ")] + 'env = gym.make("pomdp_envs/Hopper-D2-v0")\n' + loop, namespace)  # noqa: S102
     smoke_steps = load_script("scripts/quickstart.py").SIZES["smoke"][2]
     assert namespace["done"] and namespace["agent"].num_timesteps == smoke_steps  # the smoke run's gradient steps
 

@@ -23,7 +23,7 @@ def test_import_does_not_pull_in_torch_or_optional_simulators():
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
 
 
-README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+README = (Path(__file__).resolve().parent.parent / "docs" / "envs.md").read_text()  # the generated task table
 
 
 def test_catalog_lists_the_documented_ids_across_all_three_families():
