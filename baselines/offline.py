@@ -27,7 +27,7 @@ from baselines.persistence import (
 from futuredd_agent.agent import init_callback, step_count
 from futuredd_agent.checkpoint import check_same_mask, env_spaces_and_mask, read_json, refuse_overtrained
 from offline_data.loading import MaskedDataset, load_masked
-from offline_data.safe_io import recover
+from rl_common.io import recover
 
 #: std floor of observation normalization, as TD3+BC's code uses.
 OBS_STD_EPS = 1e-3

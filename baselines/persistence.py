@@ -28,8 +28,8 @@ from futuredd_agent.checkpoint import (
     versions,
     write_tensors,
 )
-from offline_data.safe_io import atomic_path
-from offline_data.torch_state import restore_sb3_state, sb3_state
+from rl_common.io import atomic_path
+from rl_common.state import restore_sb3_state, sb3_state
 
 TRAINER_TENSORS, TRAINER_JSON = "trainer.safetensors", "trainer.json"
 FORMAT_VERSION = 1

@@ -23,7 +23,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from baselines.offline import OfflineAlgorithm
 from baselines.persistence import load_weights, read_baseline, save_baseline
 from futuredd_agent.checkpoint import check_env_mask, env_mask, read_json, refuse_overtrained
-from offline_data.safe_io import recover
+from rl_common.io import recover
 
 
 class OfflineSAC(OfflineAlgorithm, SAC):

@@ -15,7 +15,7 @@ from typing import Any
 
 from benchmarking.report import load_results
 from benchmarking.runs import RunSpec, preset_drift
-from offline_data.safe_io import write_json
+from rl_common.io import write_json
 
 
 def _records(results_dir: Path) -> list[tuple[Path, dict[str, Any]]]:

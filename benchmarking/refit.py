@@ -46,7 +46,7 @@ def refit_run(record: dict[str, Any], results_dir: str | Path, steps: int, overr
     from futuredd_agent import FutureDD
     from futuredd_agent.checkpoint import read_json
     from offline_data.minari_write import minari_root
-    from offline_data.safe_io import write_json
+    from rl_common.io import write_json
 
     spec = RunSpec(**record["spec"])
     if spec.method not in DIFFUSION_METHODS:

@@ -16,7 +16,7 @@ import numpy as np
 
 from benchmarking.methods import METHODS
 from benchmarking.runs import ONLINE, RunSpec
-from offline_data.safe_io import atomic_path
+from rl_common.io import atomic_path
 
 #: The paper's row order within an env.
 KIND_ORDER = {"medium-replay": 0, "medium": 1, "medium-expert": 2, "online": 3}

@@ -27,9 +27,9 @@ from filelock import FileLock
 
 from benchmarking.methods import DIFFUSION_METHODS, check_method
 from futuredd_agent.config import FutureDDConfig, make_config, parse_overrides
-from offline_data.safe_io import write_json
 from pomdp_envs.masks import PRESETS
 from pomdp_envs.registry import env_id as pomdp_env_id
+from rl_common.io import write_json
 
 #: ``report(run_id, phase, done, total)``: how a run tells the sweep where it is.
 Reporter = Callable[[str, str, int, int], None]

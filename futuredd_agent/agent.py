@@ -45,10 +45,9 @@ from futuredd_agent.data import (
     normalizer_from_dict,
 )
 from futuredd_agent.model import FutureDDModel
-from offline_data.fingerprint import fingerprint
-from offline_data.safe_io import atomic_path, recover
-from offline_data.sb3_logs import resumable_logger
-from offline_data.torch_state import flatten_state, unflatten_state
+from rl_common.io import atomic_path, fingerprint, recover
+from rl_common.logs import resumable_logger
+from rl_common.state import flatten_state, unflatten_state
 
 #: predict's defaults that an agent carries, and saves; each can be overridden per call.
 INFERENCE_SETTINGS = ("target_return", "guidance_weight", "sampler", "sampling_steps")

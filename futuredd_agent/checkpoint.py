@@ -18,7 +18,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from offline_data.safe_io import recover
+from rl_common.io import recover
 
 WEIGHTS, AGENT_JSON = "weights.safetensors", "agent.json"
 BASELINE_JSON = "baseline.json"  # a saved baseline's (``baselines.persistence``)

@@ -26,8 +26,8 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from offline_data import source_env_id
 from offline_data.references import normalized_score
-from offline_data.safe_io import atomic_path, write_json
-from offline_data.torch_state import restore_sb3_state, sb3_state, unflatten_state
+from rl_common.io import atomic_path, write_json
+from rl_common.state import restore_sb3_state, sb3_state, unflatten_state
 
 #: SAC's SB3 defaults, with the 10k random warm-up steps RL Zoo uses on MuJoCo.
 SAC_KWARGS = {"learning_starts": 10_000, "buffer_size": 1_000_000, "batch_size": 256}

@@ -22,7 +22,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from offline_data.behavior import CheckpointRecord
-from offline_data.safe_io import write_json
+from rl_common.io import write_json
 
 SHIPPED_DIR = Path(__file__).parent / "checkpoints"
 MANIFEST = SHIPPED_DIR / "manifest.json"

@@ -16,8 +16,8 @@ import gymnasium as gym
 import minari
 import numpy as np
 
-from offline_data.fingerprint import fingerprint
 from pomdp_envs import ObservationMask, as_mask
+from rl_common.io import fingerprint
 
 
 @dataclass(frozen=True)

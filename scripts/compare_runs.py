@@ -26,8 +26,8 @@ import numpy as np
 from benchmarking.methods import METHODS
 from benchmarking.report import KIND_ORDER, format_cell, format_p, load_results, welch_p
 from benchmarking.runs import RunSpec
-from offline_data.safe_io import atomic_path
 from pomdp_envs.cli import HelpFormatter
+from rl_common.io import atomic_path
 
 #: A cell: (task, the paper's kind order, dataset row), which sorts as the Figure-2 table does.
 Key = tuple[str, int, str]

@@ -23,10 +23,10 @@ import numpy as np
 from futuredd_agent.data import OBS_NORMALIZERS, Episodes, episodes_from
 from offline_data.checkpoints import dataset_version
 from offline_data.collect import dataset_id
-from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter
 from pomdp_envs.masks import ObservationMask
 from pomdp_envs.tasks import make_base_env
+from rl_common.io import write_json
 
 #: The root's pitch in the planar walkers' observations: qpos without the root's x starts with (z, pitch).
 PITCH = "qpos[1]"

@@ -28,8 +28,8 @@ from futuredd_agent.config import parse_overrides
 from futuredd_agent.diagnostics import latent_diagnostics, planning_diagnostics
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root
-from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter, positive_int
+from rl_common.io import write_json
 
 
 def main(argv=None) -> None:

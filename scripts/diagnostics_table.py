@@ -11,8 +11,8 @@ import argparse
 from pathlib import Path
 
 from benchmarking.diagnostics_table import group_reports, markdown_table, summarize
-from offline_data.safe_io import atomic_path, write_json
 from pomdp_envs.cli import HelpFormatter
+from rl_common.io import atomic_path, write_json
 
 
 def main(argv=None) -> None:

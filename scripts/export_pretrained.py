@@ -21,8 +21,8 @@ from pathlib import Path
 from benchmarking.report import format_cell, load_results
 from benchmarking.runs import DIFFUSION_METHODS, RunSpec
 from offline_data.collect import KINDS
-from offline_data.safe_io import atomic_path, write_json
 from pomdp_envs.cli import HelpFormatter
+from rl_common.io import atomic_path, write_json
 
 
 def best_runs(records: list[dict], kinds, methods, masks=("D2",)) -> dict[str, tuple[dict, list[float]]]:

@@ -32,8 +32,8 @@ from benchmarking.report import format_cell, format_p, load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
-from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter, positive_int
+from rl_common.io import write_json
 
 #: name -> (benchmark method, FutureDD config overrides on top of the cpu preset). "futuredd" is the paper's
 #: algorithm at the cpu preset; the others each add mechanisms that are off in the paper preset.

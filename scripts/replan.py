@@ -32,8 +32,8 @@ from benchmarking import evaluate
 from futuredd_agent import FutureDD
 from futuredd_agent.agent import INFERENCE_SETTINGS
 from futuredd_agent.config import parse_overrides
-from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter, positive_int
+from rl_common.io import write_json
 
 #: Config fields that planning reads and a trained agent's weights do not fix. start_padding changes training
 #: windows too: set after training, it asks how an agent trained without it plans with it.

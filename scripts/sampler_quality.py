@@ -28,8 +28,8 @@ from benchmarking.report import format_cell, format_p, load_results, welch_p
 from benchmarking.runs import RunSpec
 from benchmarking.sweep import run_sweep
 from offline_data.minari_write import minari_root
-from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter, positive_int
+from rl_common.io import write_json
 
 #: (sampler, denoising steps); None: all K steps.
 SAMPLERS = (("ddpm", None), ("ddim", 10), ("ddim", 5), ("warm", 5), ("warm", 3), ("warm", 2))

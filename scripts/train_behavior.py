@@ -48,9 +48,9 @@ from offline_data.checkpoints import (
     task_selection,
     update_shipped_manifest,
 )
-from offline_data.safe_io import atomic_path, recover
-from offline_data.sb3_logs import resumable_logger
 from pomdp_envs.cli import HelpFormatter, positive_int
+from rl_common.io import atomic_path, recover
+from rl_common.logs import resumable_logger
 
 
 def train(args) -> None:

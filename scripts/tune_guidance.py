@@ -34,8 +34,8 @@ from latent_study import CONFIGS, config_name
 from benchmarking.report import load_results
 from benchmarking.runs import RunSpec
 from offline_data.minari_write import minari_root
-from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter, positive_int
+from rl_common.io import write_json
 
 #: Validation episodes of a run: VALIDATION_SEED + its test episodes' seeds (``RunSpec.episode_seed`` + i), so
 #: the two never meet.

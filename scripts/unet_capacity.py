@@ -21,8 +21,8 @@ import torch
 
 from futuredd_agent import make_config
 from futuredd_agent.nets import TemporalUnet
-from offline_data.safe_io import write_json
 from pomdp_envs.cli import HelpFormatter, positive_int
+from rl_common.io import write_json
 
 
 def channel_errors(channels: int, width: int, full_skip: bool, *, steps: int, seed: int, batch: int = 64,

@@ -543,7 +543,7 @@ def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_che
                                                                                         monkeypatch):
     """atomic_path swaps a directory by two renames; a kill between them leaves only `.ckpt.old`,
     which resume must find rather than silently start again from step 0."""
-    import offline_data.safe_io as safe_io
+    import rl_common.io as rl_io
 
     every, ckpt = TINY["checkpoint_every"], tmp_path / "ckpt"
     tiny_agent().learn(episodes, total_steps=every, progress_bar=False, checkpoint_dir=ckpt)
@@ -555,7 +555,7 @@ def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_che
             raise _Killed
         return replace(src, dst)
 
-    monkeypatch.setattr(safe_io.os, "replace", killed_between_the_renames)
+    monkeypatch.setattr(rl_io.os, "replace", killed_between_the_renames)
     with pytest.raises(_Killed):
         tiny_agent().learn(episodes, total_steps=2 * every, progress_bar=False, checkpoint_dir=ckpt, resume=True)
     monkeypatch.undo()
@@ -635,7 +635,7 @@ def test_learn_rejects_data_of_the_wrong_width(episodes):
 def test_a_reader_that_recovers_mid_swap_does_not_break_the_writer(trained, tmp_path, monkeypatch):
     """A load from another process between a checkpoint's two renames puts `.agent.old` back; the writer swaps
     again instead of failing (which would stop training)."""
-    import offline_data.safe_io as safe_io
+    import rl_common.io as rl_io
 
     trained.save(tmp_path / "agent")
     replace, calls = os.replace, []
@@ -644,10 +644,10 @@ def test_a_reader_that_recovers_mid_swap_does_not_break_the_writer(trained, tmp_
         calls.append(dst)
         result = replace(src, dst)
         if len(calls) == 1:  # the old version is now `.agent.old`: a reader recovers it
-            safe_io.recover(tmp_path / "agent")
+            rl_io.recover(tmp_path / "agent")
         return result
 
-    monkeypatch.setattr(safe_io.os, "replace", a_reader_between_the_renames)
+    monkeypatch.setattr(rl_io.os, "replace", a_reader_between_the_renames)
     trained.save(tmp_path / "agent", inference_only=True)
     monkeypatch.undo()
     assert json.loads((tmp_path / "agent" / AGENT_JSON).read_text())["inference_only"] is True

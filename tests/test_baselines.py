@@ -156,7 +156,7 @@ def test_a_training_state_of_another_dataset_or_a_corrupt_one_is_refused(tiny_ho
 
 def test_a_save_cut_between_its_two_renames_leaves_the_previous_version_loadable(tiny_hopper, tmp_path,
                                                                                   monkeypatch):
-    import offline_data.safe_io as safe_io
+    import rl_common.io as rl_io
 
     data, env_id, _ = tiny_hopper
     first = train_method("bc", env_id, data, steps=2, seed=0)
@@ -168,7 +168,7 @@ def test_a_save_cut_between_its_two_renames_leaves_the_previous_version_loadable
             raise _CutOff
         return replace(src, dst)
 
-    monkeypatch.setattr(safe_io.os, "replace", cut_before_the_second_rename)
+    monkeypatch.setattr(rl_io.os, "replace", cut_before_the_second_rename)
     with pytest.raises(_CutOff):  # killed after the old version moved aside, before the new one moved in
         train_method("bc", env_id, data, steps=4, seed=0).save(tmp_path / "bc")
     monkeypatch.undo()

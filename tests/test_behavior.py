@@ -63,7 +63,7 @@ def test_merge_rerun_adds_denser_checkpoints_only_when_the_rerun_retraced_the_ru
     import pytest
 
     from offline_data.behavior import CheckpointRecord, merge_rerun, read_manifest
-    from offline_data.safe_io import write_json
+    from rl_common.io import write_json
 
     def run(name, steps, weights):
         directory = tmp_path / name
@@ -113,7 +113,7 @@ def test_export_ships_the_actors_the_datasets_act_with_under_the_runs_name(tmp_p
 
     import offline_data.checkpoints as checkpoints
     from offline_data.behavior import CheckpointRecord
-    from offline_data.safe_io import write_json
+    from rl_common.io import write_json
 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
     import train_behavior

@@ -1,13 +1,18 @@
-"""Atomic writes: a reader sees the old file or the new one, never half of one."""
+"""File I/O that every package shares: atomic writes (a reader sees the old file or the new one, never half of
+one) and the fingerprint of arrays (what a saved training state records of the data it was trained on)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 import tempfile
+from collections.abc import Iterable
 from contextlib import contextmanager
 from pathlib import Path
+
+import numpy as np
 
 
 def _settle(path: Path) -> None:
@@ -103,3 +108,15 @@ def recover(path: str | os.PathLike) -> Path:
 def write_json(path: str | os.PathLike, data) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def fingerprint(arrays: Iterable[np.ndarray]) -> str:
+    """SHA-256 (hex) over each array's dtype, shape and bytes, in order: equal for the same data
+    split the same way, different if any value, dtype, shape or split differs. A training state records it,
+    so that resuming on other data is refused rather than silently mixing the two."""
+    digest = hashlib.sha256()
+    for array in arrays:
+        array = np.ascontiguousarray(array)
+        digest.update(f"{array.dtype.str}{array.shape};".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
