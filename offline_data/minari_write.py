@@ -25,6 +25,7 @@ from minari.namespace import create_namespace, list_local_namespaces
 from minari.storage import get_dataset_path
 
 from offline_data.rollout import Episode
+from rl_common.io import pid_alive
 
 PARTIAL_DIR = ".partial"
 AUTHOR = "futuredd offline_data"
@@ -60,22 +61,12 @@ def to_buffers(episodes: Sequence[Episode]) -> list[EpisodeBuffer]:
             for i, ep in enumerate(episodes)]
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def clean_stale_partials(root: Path) -> list[Path]:
     """Remove the temporary roots of writes whose process no longer runs."""
     removed = []
     for path in sorted((root / PARTIAL_DIR).glob("*")):
         pid = path.name.split("-", 1)[0]
-        if pid.isdigit() and not _pid_alive(int(pid)):
+        if pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(path, ignore_errors=True)
             removed.append(path)
     return removed

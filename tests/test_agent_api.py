@@ -1,5 +1,6 @@
 """FutureDD's SB3-style API: learn, predict, evaluate_policy, save/load, resume, bad input."""
 
+import errno
 import json
 import os
 import re
@@ -652,6 +653,29 @@ def test_a_reader_that_recovers_mid_swap_does_not_break_the_writer(trained, tmp_
     monkeypatch.undo()
     assert json.loads((tmp_path / "agent" / AGENT_JSON).read_text())["inference_only"] is True
     assert not (tmp_path / ".agent.old").exists()
+
+
+def test_a_save_on_a_full_disk_raises_an_oserror_naming_the_path_and_keeps_the_previous_version(trained, tmp_path,
+                                                                                             monkeypatch):
+    """safetensors reports the OS error in its own exception type; the caller gets an OSError with its errno."""
+    from safetensors import SafetensorError
+
+    import futuredd_agent.checkpoint as checkpoint
+
+    path = tmp_path / "agent"
+    trained.save(path)
+    before = {p.name: p.read_bytes() for p in path.iterdir()}
+
+    def full(*args, **kwargs):  # what safetensors raises when a write fails for lack of space
+        raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+    monkeypatch.setattr(checkpoint, "save_file", full)
+    with pytest.raises(OSError, match=re.escape(str(path))) as caught:
+        trained.save(path, inference_only=True)
+    monkeypatch.undo()
+    assert caught.value.errno == errno.ENOSPC
+    assert {p.name: p.read_bytes() for p in path.iterdir()} == before and os.listdir(tmp_path) == ["agent"]
+    assert FutureDD.load(path).num_timesteps == trained.num_timesteps
 
 
 @pytest.mark.parametrize("start_padding, shifts", [("none", [False, True, True]), ("first", [True, True, True])])

@@ -2,7 +2,9 @@
 the harness, and survives save/load with identical actions."""
 
 import dataclasses
+import errno
 import os
+import re
 import shutil
 
 import gymnasium as gym
@@ -174,6 +176,28 @@ def test_a_save_cut_between_its_two_renames_leaves_the_previous_version_loadable
     monkeypatch.undo()
     assert not (tmp_path / "bc").exists()
     loaded = TD3BC.load(tmp_path / "bc")
+    assert loaded.num_timesteps == 2
+    np.testing.assert_array_equal(_actions(loaded, data.observations[:5]), _actions(first, data.observations[:5]))
+
+
+def test_a_save_on_a_full_disk_raises_an_oserror_naming_the_path_and_keeps_the_previous_version(tiny_hopper, tmp_path,
+                                                                                             monkeypatch):
+    import rl_common.io as rl_io
+
+    data, env_id, _ = tiny_hopper
+    first = train_method("bc", env_id, data, steps=2, seed=0)
+    path = tmp_path / "bc"
+    first.save(path)
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(rl_io.os, "fsync", full)  # the data is written, but cannot be flushed to the disk
+    with pytest.raises(OSError, match=re.escape(str(path))) as caught:
+        train_method("bc", env_id, data, steps=4, seed=0).save(path)
+    monkeypatch.undo()
+    assert caught.value.errno == errno.ENOSPC and os.listdir(tmp_path) == ["bc"]
+    loaded = TD3BC.load(path)
     assert loaded.num_timesteps == 2
     np.testing.assert_array_equal(_actions(loaded, data.observations[:5]), _actions(first, data.observations[:5]))
 
