@@ -115,7 +115,7 @@ def load_masked(dataset: str | minari.MinariDataset, mask: ObservationMask | str
                          f"{space.shape[0]}-dim observations")
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "final", "act", "rew", "term", "trunc")}
     lengths = []
-    for episode in dataset.iterate_episodes():
+    for episode in _episodes(dataset, name):
         obs = np.asarray(episode.observations)
         n = len(episode.rewards)
         if n == 0 or obs.shape[0] != n + 1:
@@ -143,6 +143,20 @@ def load_masked(dataset: str | minari.MinariDataset, mask: ObservationMask | str
         final_observations=cat["final"], mask=mask,
         ref_min_score=_optional_float(metadata.get("ref_min_score")),
         ref_max_score=_optional_float(metadata.get("ref_max_score")))
+
+
+def _episodes(dataset: minari.MinariDataset, name: str):
+    """``dataset``'s episodes; a file that cannot be read is an error that names the dataset and the file (h5py's
+    names neither): an ``OSError`` where the system refused it, a ``ValueError`` where it is truncated or corrupt."""
+    try:
+        yield from dataset.iterate_episodes()
+    except (OSError, KeyError, RuntimeError) as err:
+        main = dataset.storage.data_path / "main_data.hdf5"  # Minari's hdf5 format; others are a folder of files
+        where = main if main.is_file() else dataset.storage.data_path
+        if isinstance(err, OSError) and err.errno is not None:
+            raise OSError(err.errno, f"dataset {name!r} cannot be read from {where}: {err.strerror}") from err
+        raise ValueError(f"dataset {name!r} cannot be read from {where}, which is truncated or corrupt: collect "
+                         f"or download it again ({type(err).__name__}: {err})") from err
 
 
 def _optional_float(value) -> float | None:

@@ -323,6 +323,20 @@ def test_killed_write_leaves_no_dataset_and_rerun_works(root):
     assert not (root / PARTIAL_DIR).exists()  # the dead run's leftovers are gone, and the folder
 
 
+def test_a_truncated_dataset_file_is_an_error_naming_the_dataset_and_the_file(root):
+    """A copy or download cut off: h5py's own error names neither."""
+    name = dataset_id(TASK, "random")
+    write_dataset(name, collect_kind(TASK, "random", steps=30, num_envs=2, progress=False), ENV_ID,
+                  ref_scores=reference_scores(TASK))
+    file = root / name / "data" / "main_data.hdf5"
+    data = file.read_bytes()
+    for size in (0, len(data) // 2):
+        file.write_bytes(data[:size])
+        with pytest.raises(ValueError, match="truncated or corrupt") as caught:
+            load_masked(name)
+        assert repr(name) in str(caught.value) and str(file) in str(caught.value)
+
+
 def test_minari_built_dataset_loads_through_load_masked(root):
     name = "mujoco/hopper/medium-v0"  # the hosted id, built here with Minari's own API
     buffers = buffers_from_env(3)
