@@ -180,6 +180,18 @@ def _saving_error(err: Exception, path: Path) -> OSError | None:
 
 
 @contextmanager
+def _saving(path: Path):
+    """Raise an I/O failure inside the block as the ``OSError`` of :func:`_saving_error`."""
+    try:
+        yield
+    except Exception as err:
+        failure = _saving_error(err, path)
+        if failure is None:
+            raise
+        raise failure from err
+
+
+@contextmanager
 def atomic_path(path: str | os.PathLike):
     """Yield a temporary path beside ``path``; rename it over ``path`` on success.
 
@@ -199,29 +211,20 @@ def atomic_path(path: str | os.PathLike):
     :func:`recover` of ``path``.
     """
     path = Path(path)
-    try:
+    with _saving(path):
         path.parent.mkdir(parents=True, exist_ok=True)
         _remove_dead_temporaries(path)
         tmp = Path(tempfile.mkdtemp(prefix=_temporary_prefix(path), suffix=".tmp", dir=path.parent)) / path.name
-    except OSError as err:
-        failure = _saving_error(err, path)
-        if failure is None:
-            raise
-        raise failure from err
     try:
-        yield tmp
-        _settle(tmp)
-        if tmp.is_dir():
-            with _swap_lock(path):
-                _swap(tmp, path)
-        else:
-            os.replace(tmp, path)
-        _fsync_dir(path.parent)  # the renames themselves
-    except Exception as err:
-        failure = _saving_error(err, path)
-        if failure is None:
-            raise
-        raise failure from err
+        with _saving(path):
+            yield tmp
+            _settle(tmp)
+            if tmp.is_dir():
+                with _swap_lock(path):
+                    _swap(tmp, path)
+            else:
+                os.replace(tmp, path)
+            _fsync_dir(path.parent)  # the renames themselves
     finally:
         shutil.rmtree(tmp.parent, ignore_errors=True)
 
