@@ -15,8 +15,7 @@ import numpy as np
 import torch
 
 from futuredd_agent.version import __version__
-from offline_data.safe_io import atomic_path
-from offline_data.torch_state import restore_sb3_state, sb3_state
+from rl_common.io import atomic_path
 from rl_common.models import (
     WEIGHTS,
     box_from_dict,
@@ -30,6 +29,7 @@ from rl_common.models import (
     versions,
     write_tensors,
 )
+from rl_common.state import restore_sb3_state, sb3_state
 
 BASELINE_JSON = "baseline.json"
 register_saved_kind(BASELINE_JSON, "a baseline")

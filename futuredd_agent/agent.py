@@ -34,10 +34,10 @@ from futuredd_agent.planning import (
     push_rows,
 )
 from futuredd_agent.samplers import make_sampler
-from offline_data.fingerprint import fingerprint
-from offline_data.torch_state import flatten_state, unflatten_state
+from rl_common.io import fingerprint
 from rl_common.learner import OfflineLearner
 from rl_common.models import box_to_dict, check_same_mask, env_spaces_and_mask
+from rl_common.state import flatten_state, unflatten_state
 
 
 class FutureDD(OfflineLearner):
@@ -363,7 +363,7 @@ class FutureDD(OfflineLearner):
 
 
 def episodes_fingerprint(episodes: Episodes) -> str:
-    """The fingerprint of masked episodes (``offline_data.fingerprint``)."""
+    """The fingerprint of masked episodes (``rl_common.io.fingerprint``)."""
     return fingerprint([*episodes.observations, *episodes.actions, *episodes.rewards,
                         np.asarray(episodes.terminated, dtype=bool)])
 

@@ -14,7 +14,7 @@ import torch
 
 from futuredd_agent.data import normalizer_from_dict
 from futuredd_agent.version import __version__
-from offline_data.safe_io import atomic_path
+from rl_common.io import atomic_path
 from rl_common.models import (
     WEIGHTS,
     box_from_dict,

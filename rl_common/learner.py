@@ -18,8 +18,8 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from tqdm.auto import tqdm
 
-from offline_data.safe_io import atomic_path, recover
-from offline_data.sb3_logs import resumable_logger
+from rl_common.io import atomic_path, recover
+from rl_common.logs import resumable_logger
 from rl_common.models import TRAINER_JSON, TRAINER_WEIGHTS, read_json, read_tensors, write_tensors
 
 #: The training checkpoint's format: trainer.json (progress, settings, the algorithm's state) and

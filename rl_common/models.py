@@ -17,7 +17,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from offline_data.safe_io import recover
+from rl_common.io import recover
 
 WEIGHTS = "weights.safetensors"
 TRAINER_WEIGHTS, TRAINER_JSON = "trainer.safetensors", "trainer.json"

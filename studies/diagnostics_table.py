@@ -21,8 +21,8 @@ from statistics import mean
 from typing import Any
 
 from futuredd_agent.config import FutureDDConfig
-from offline_data.safe_io import atomic_path, write_json
 from pomdp_envs.cli import HelpFormatter
+from rl_common.io import atomic_path, write_json
 
 #: (key in the report's ``planning``, column label). "prior": the plan planning makes (z from the prior), whose
 #: errors are ``planning``'s top-level ``plan_next_obs_mse`` and ``plan_action_mse``.

@@ -45,7 +45,7 @@ def refit_run(record: dict[str, Any], results_dir: str | Path, steps: int, overr
     from benchmarking.methods import model_config
     from futuredd_agent.experimental import StudyFutureDD
     from offline_data.minari_write import minari_root
-    from offline_data.safe_io import write_json
+    from rl_common.io import write_json
     from rl_common.models import read_json
 
     spec = RunSpec(**record["spec"])

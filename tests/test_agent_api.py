@@ -1,5 +1,6 @@
 """FutureDD's SB3-style API: learn, predict, evaluate_policy, save/load, resume, bad input."""
 
+import errno
 import json
 import os
 import re
@@ -546,7 +547,7 @@ def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_che
                                                                                         monkeypatch):
     """atomic_path swaps a directory by two renames; a kill between them leaves only `.ckpt.old`,
     which resume must find rather than silently start again from step 0."""
-    import offline_data.safe_io as safe_io
+    import rl_common.io as rl_io
 
     every, ckpt = CHECKPOINT_EVERY, tmp_path / "ckpt"
     tiny_agent().learn(episodes, total_steps=every, progress_bar=False, checkpoint_dir=ckpt)
@@ -558,7 +559,7 @@ def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_che
             raise _Killed
         return replace(src, dst)
 
-    monkeypatch.setattr(safe_io.os, "replace", killed_between_the_renames)
+    monkeypatch.setattr(rl_io.os, "replace", killed_between_the_renames)
     with pytest.raises(_Killed):
         tiny_agent().learn(episodes, total_steps=2 * every, progress_bar=False, checkpoint_dir=ckpt, resume=True)
     monkeypatch.undo()
@@ -638,7 +639,7 @@ def test_learn_rejects_data_of_the_wrong_width(episodes):
 def test_a_reader_that_recovers_mid_swap_does_not_break_the_writer(trained, tmp_path, monkeypatch):
     """A load from another process between a checkpoint's two renames puts `.agent.old` back; the writer swaps
     again instead of failing (which would stop training)."""
-    import offline_data.safe_io as safe_io
+    import rl_common.io as rl_io
 
     trained.save(tmp_path / "agent")
     replace, calls = os.replace, []
@@ -647,14 +648,37 @@ def test_a_reader_that_recovers_mid_swap_does_not_break_the_writer(trained, tmp_
         calls.append(dst)
         result = replace(src, dst)
         if len(calls) == 1:  # the old version is now `.agent.old`: a reader recovers it
-            safe_io.recover(tmp_path / "agent")
+            rl_io.recover(tmp_path / "agent")
         return result
 
-    monkeypatch.setattr(safe_io.os, "replace", a_reader_between_the_renames)
+    monkeypatch.setattr(rl_io.os, "replace", a_reader_between_the_renames)
     trained.save(tmp_path / "agent", inference_only=True)
     monkeypatch.undo()
     assert json.loads((tmp_path / "agent" / AGENT_JSON).read_text())["inference_only"] is True
     assert not (tmp_path / ".agent.old").exists()
+
+
+def test_a_save_on_a_full_disk_raises_an_oserror_naming_the_path_and_keeps_the_previous_version(trained, tmp_path,
+                                                                                             monkeypatch):
+    """safetensors reports the OS error in its own exception type; the caller gets an OSError with its errno."""
+    from safetensors import SafetensorError
+
+    import rl_common.models as models
+
+    path = tmp_path / "agent"
+    trained.save(path)
+    before = {p.name: p.read_bytes() for p in path.iterdir()}
+
+    def full(*args, **kwargs):  # what safetensors raises when a write fails for lack of space
+        raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+    monkeypatch.setattr(models, "save_file", full)
+    with pytest.raises(OSError, match=re.escape(str(path))) as caught:
+        trained.save(path, inference_only=True)
+    monkeypatch.undo()
+    assert caught.value.errno == errno.ENOSPC
+    assert {p.name: p.read_bytes() for p in path.iterdir()} == before and os.listdir(tmp_path) == ["agent"]
+    assert FutureDD.load(path).num_timesteps == trained.num_timesteps
 
 
 @pytest.mark.parametrize("start_padding, shifts", [("none", [False, True, True]), ("first", [True, True, True])])
