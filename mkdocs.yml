@@ -47,6 +47,8 @@ plugins:
             show_root_full_path: true
             show_if_no_docstring: true
             members_order: source
+            inherited_members: true
+            preload_modules: [rl_common]
             merge_init_into_class: true
             separate_signature: true
             show_signature_annotations: true

@@ -26,7 +26,8 @@ from typing import Any
 from filelock import FileLock
 
 from benchmarking.methods import DIFFUSION_METHODS, check_method, futuredd_class
-from futuredd_agent.config import FutureDDConfig, make_config, parse_overrides
+from futuredd_agent.config import FutureDDConfig, make_config
+from pomdp_envs.cli import parse_overrides
 from pomdp_envs.masks import PRESETS
 from pomdp_envs.registry import env_id as pomdp_env_id
 from rl_common.io import write_json

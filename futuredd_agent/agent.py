@@ -8,7 +8,6 @@ the files ``persistence.py``'s.
 from __future__ import annotations
 
 import copy
-import warnings
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -21,23 +20,24 @@ from stable_baselines3.common.logger import Logger
 from futuredd_agent.config import GRAD_CLIP, VARIANTS, FutureDDConfig, make_config
 from futuredd_agent.data import OBS_NORMALIZERS, Episodes, LimitsNormalizer, WindowSampler, episodes_from
 from futuredd_agent.model import FutureDDModel
-from futuredd_agent.persistence import load_agent, save_agent, weights
+from futuredd_agent.persistence import load_agent, save_agent, training_state, training_state_restorer
 from futuredd_agent.planning import (
     AgentState,
     call_generator,
     check_observation,
     check_state,
+    checked_guidance,
     drawer,
     empty_state,
     episode_seed,
     episode_starts,
     push_rows,
+    warn_if_stateless,
 )
 from futuredd_agent.samplers import make_sampler
 from rl_common.io import fingerprint
 from rl_common.learner import OfflineLearner
 from rl_common.models import box_to_dict, check_same_mask, env_spaces_and_mask
-from rl_common.state import flatten_state, unflatten_state
 
 
 class FutureDD(OfflineLearner):
@@ -216,39 +216,10 @@ class FutureDD(OfflineLearner):
             torch._foreach_lerp_(ema, online, 1 - self.config.ema_decay)
 
     def _training_state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-        """Weights, optimizer, both RNGs, the normalizer and the recent losses: a resumed run continues exactly."""
-        structure, optimizer_tensors = flatten_state(self.optimizer.state_dict(), "optimizer")
-        tensors = {**weights(self), **optimizer_tensors, "torch_rng": torch.get_rng_state()}
-        if self.device.type == "cuda":  # the loss draws its noise on the model's device
-            tensors["cuda_rng"] = torch.cuda.get_rng_state(self.device)
-        return {"optimizer": structure, "data_rng": self._data_rng.bit_generator.state,
-                "obs_normalizer": self.obs_normalizer.to_dict(), "recent_logs": list(self._recent_logs)}, tensors
+        return training_state(self)
 
     def _restore_training_state(self, state: dict[str, Any], tensors: dict[str, torch.Tensor]):
-        from futuredd_agent.data import normalizer_from_dict
-        from rl_common.models import load_state_strict
-
-        normalizer = normalizer_from_dict(state["obs_normalizer"], self.config.obs_normalization,
-                                          self.observation_space.shape[0])
-        optimizer_state, recent = unflatten_state(state["optimizer"], tensors), state["recent_logs"]
-        model, ema = copy.deepcopy(self.model), copy.deepcopy(self.ema)
-        load_state_strict(model, tensors, "model.", Path("trainer.safetensors"))
-        load_state_strict(ema, tensors, "ema.", Path("trainer.safetensors"))
-        torch_rng, data_rng = tensors["torch_rng"], state["data_rng"]
-
-        def restore() -> None:
-            self.model.load_state_dict(model.state_dict())
-            self.ema.load_state_dict(ema.state_dict())
-            self.obs_normalizer = normalizer
-            self.optimizer.load_state_dict(optimizer_state)
-            torch.set_rng_state(torch_rng)
-            if self.device.type == "cuda" and "cuda_rng" in tensors:
-                torch.cuda.set_rng_state(tensors["cuda_rng"], self.device)
-            self._data_rng.bit_generator.state = data_rng
-            self._recent_logs = deque([{str(k): float(v) for k, v in logs.items()} for logs in recent],
-                                      maxlen=self.LOSS_WINDOW)
-
-        return restore
+        return training_state_restorer(self, state, tensors)
 
     @property
     def recent_losses(self) -> dict[str, float]:
@@ -280,12 +251,13 @@ class FutureDD(OfflineLearner):
         obs, single = check_observation(observation, self.observation_space.shape[0])
         n = obs.shape[0]
         state_ = check_state(state, empty_state(n, cfg.history, cfg.horizon, self.model.state_dim))
-        self._warn_if_stateless(state, episode_start)
+        self._stateless_calls = warn_if_stateless(self._stateless_calls, state, episode_start, cfg.history)
         starts = episode_starts(state, episode_start, n)
         for i in np.flatnonzero(starts):
             state_.lengths[i], state_.calls[i] = 0, 0
             state_.noise_seeds[i] = episode_seed(self.noise_seed, obs[i])
-        target, weight = self._checked_guidance(target_return, guidance_weight)
+        target, weight = checked_guidance(self.target_return if target_return is None else target_return,
+                                          self.guidance_weight if guidance_weight is None else guidance_weight)
         chosen = self.make_sampler(self.sampler if sampler is None else sampler,
                                    self.sampling_steps if sampling_steps is None else sampling_steps)
         generators = [call_generator(state_.noise_seeds[i], state_.calls[i]) for i in range(n)]
@@ -323,31 +295,6 @@ class FutureDD(OfflineLearner):
         began = torch.as_tensor(starts, device=self.device)
         past[began] = obs[began][:, None]
         return past
-
-    def _checked_guidance(self, target_return, guidance_weight) -> tuple[float, float]:
-        target = self.target_return if target_return is None else target_return
-        if target is None:
-            raise ValueError("no target_return: pass one, set agent.target_return, or learn() first (the default "
-                             "is the best return-to-go in the training data)")
-        weight = self.guidance_weight if guidance_weight is None else guidance_weight
-        for name, value in (("target_return", target), ("guidance_weight", weight)):
-            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-                raise TypeError(f"{name} must be a number; got {value!r}")
-        if not np.isfinite(target):  # NaN would plan NaN actions
-            raise ValueError(f"target_return must be finite; got {target}")
-        if not (np.isfinite(weight) and weight >= 0):
-            raise ValueError(f"guidance_weight must be finite and >= 0; got {weight}")
-        return target, weight
-
-    def _warn_if_stateless(self, state: AgentState | None, episode_start) -> None:
-        """Warn once when a second call in a row comes with neither a state nor ``episode_start``: each such
-        call starts a new episode, with no history (SB3's ``evaluate_policy`` passes the state back)."""
-        self._stateless_calls = self._stateless_calls + 1 if state is None and episode_start is None else 0
-        if self._stateless_calls == 2 and self.config.history > 1:
-            warnings.warn("FutureDD.predict was called twice in a row without state: each such call plans as an "
-                          "episode's first step, with no history. Pass the state that predict returns "
-                          "(`action, state = agent.predict(obs, state=state, episode_start=done)`), or "
-                          "episode_start=[True, ...] where a fresh episode is meant", UserWarning, stacklevel=3)
 
     # ------------------------------------------------------------ persistence
     def save(self, path: str | Path, inference_only: bool = False) -> None:

@@ -7,11 +7,8 @@ of their own (``StudyConfig``), never as fields here.
 
 from __future__ import annotations
 
-import json
 import math
 import numbers
-import re
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -285,25 +282,6 @@ def make_config(preset: str | FutureDDConfig = "cpu", variant: str = "futuredd",
         raise ValueError(f"variant {variant!r} fixes {VARIANTS[variant]}; the overrides {conflicts} contradict it "
                          f"(use the variant whose config that is)")
     return config_class(**{**base, **VARIANTS[variant], **overrides})
-
-
-def parse_overrides(pairs: str | Sequence[str]) -> dict[str, Any]:
-    """Config overrides from text: ``"a=1,b=obs"`` or ``["a=1", "b=obs"]`` -> ``{"a": 1, "b": "obs"}``.
-
-    Each value is read as JSON where it parses (numbers, booleans, lists), else taken as a string; a comma splits
-    pairs only where a ``key=`` follows, so ``"unet_mults=[1,2],beta=0.1"`` holds a list.
-    """
-    items = re.split(r",(?=\s*[A-Za-z_]\w*\s*=)", pairs) if isinstance(pairs, str) else list(pairs)
-    overrides: dict[str, Any] = {}
-    for item in filter(None, (part.strip() for part in items)):
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"config overrides are key=value pairs; got {item!r}")
-        try:
-            overrides[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key.strip()] = value.strip()
-    return overrides
 
 
 def preset_differences(preset: str = "cpu", reference: str = "paper") -> list[tuple[str, Any, Any]]:

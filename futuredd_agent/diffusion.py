@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -31,6 +32,17 @@ def guided_epsilon(eps_conditional: torch.Tensor, eps_unconditional: torch.Tenso
 Inpaint = Callable[[torch.Tensor], torch.Tensor]
 Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 Draw = Callable[[tuple[int, ...]], torch.Tensor]  # standard normal noise of a shape, its first axis the envs
+
+
+class Plan(NamedTuple):
+    """One batch to plan: the denoiser, the in-painting and clipping of x_0, the noise source, the shape."""
+
+    denoise: Denoiser
+    inpaint: Inpaint
+    clip: Inpaint
+    draw: Draw
+    shape: tuple[int, ...]
+    temperature: float
 
 
 class GaussianDiffusion(nn.Module):

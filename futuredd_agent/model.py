@@ -10,11 +10,11 @@ import torch
 from torch import nn
 
 from futuredd_agent.config import LATENT_CLIP, LOG_STD_RANGE, FutureDDConfig
-from futuredd_agent.diffusion import Draw, GaussianDiffusion, guided_epsilon
+from futuredd_agent.diffusion import Draw, GaussianDiffusion, Plan, guided_epsilon
 from futuredd_agent.nets import FutureEncoder, InverseDynamics, Prior, TemporalUnet
 from futuredd_agent.nets.future import gaussian_kl
 from futuredd_agent.nets.unet import conv_backend_for
-from futuredd_agent.samplers import Sampler, SampleRequest
+from futuredd_agent.samplers import Sampler
 
 
 def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -180,7 +180,7 @@ class FutureDDModel(nn.Module):
             eps = self.unet(torch.cat([x, x]), torch.cat([k, k]), returns, use_returns)
             return guided_epsilon(eps[:n], eps[n:], guidance_weight)
 
-        request = SampleRequest(denoise, lambda x: torch.where(known, known_values, x), self.clip_plan, draw, shape,
+        request = Plan(denoise, lambda x: torch.where(known, known_values, x), self.clip_plan, draw, shape,
                                 cfg.temperature)
         with conv_backend_for(2 * n * cfg.horizon, device):
             x0 = sampler.sample(self.diffusion, request, previous, shift)

@@ -5,7 +5,9 @@ fields, and load through their own class.
 
 from __future__ import annotations
 
+import copy
 import json
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +30,7 @@ from rl_common.models import (
     versions,
     write_tensors,
 )
+from rl_common.state import flatten_state, unflatten_state
 
 AGENT_JSON = "agent.json"
 FORMAT_VERSION = 2  # 2: the banded future encoder
@@ -123,3 +126,39 @@ def load_agent(cls, path: str | Path, device: str = "cpu", env: gym.Env | None =
         raise ValueError(f"{path / AGENT_JSON} has corrupt inference settings: {err}") from err
     agent.model.eval()
     return agent
+
+
+def training_state(agent) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """An agent's training state for ``rl_common.learner``: weights, optimizer, both RNGs, the normalizer and the
+    recent losses, so that a resumed run continues exactly."""
+    structure, optimizer_tensors = flatten_state(agent.optimizer.state_dict(), "optimizer")
+    tensors = {**weights(agent), **optimizer_tensors, "torch_rng": torch.get_rng_state()}
+    if agent.device.type == "cuda":  # the loss draws its noise on the model's device
+        tensors["cuda_rng"] = torch.cuda.get_rng_state(agent.device)
+    return {"optimizer": structure, "data_rng": agent._data_rng.bit_generator.state,
+            "obs_normalizer": agent.obs_normalizer.to_dict(), "recent_logs": list(agent._recent_logs)}, tensors
+
+
+def training_state_restorer(agent, state: dict[str, Any], tensors: dict[str, torch.Tensor]):
+    """Checks ``training_state``'s output and returns the function that restores it into ``agent``."""
+    normalizer = normalizer_from_dict(state["obs_normalizer"], agent.config.obs_normalization,
+                                      agent.observation_space.shape[0])
+    optimizer_state, recent = unflatten_state(state["optimizer"], tensors), state["recent_logs"]
+    model, ema = copy.deepcopy(agent.model), copy.deepcopy(agent.ema)
+    load_state_strict(model, tensors, "model.", Path("trainer.safetensors"))
+    load_state_strict(ema, tensors, "ema.", Path("trainer.safetensors"))
+    torch_rng, data_rng = tensors["torch_rng"], state["data_rng"]
+
+    def restore() -> None:
+        agent.model.load_state_dict(model.state_dict())
+        agent.ema.load_state_dict(ema.state_dict())
+        agent.obs_normalizer = normalizer
+        agent.optimizer.load_state_dict(optimizer_state)
+        torch.set_rng_state(torch_rng)
+        if agent.device.type == "cuda" and "cuda_rng" in tensors:
+            torch.cuda.set_rng_state(tensors["cuda_rng"], agent.device)
+        agent._data_rng.bit_generator.state = data_rng
+        agent._recent_logs = deque([{str(k): float(v) for k, v in logs.items()} for logs in recent],
+                                  maxlen=agent.LOSS_WINDOW)
+
+    return restore

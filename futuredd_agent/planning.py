@@ -4,6 +4,7 @@ only, never on the other envs of the batch or their order."""
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -104,3 +105,31 @@ def push_rows(state: AgentState, rows: np.ndarray, starts: np.ndarray, pad_with_
     if pad_with_first:
         history[starts], lengths[starts] = rows[starts][:, None], depth
     return full
+
+
+def checked_guidance(target, weight) -> tuple[float, float]:
+    """predict's target return and guidance weight, checked: numbers, finite, a weight >= 0."""
+    if target is None:
+        raise ValueError("no target_return: pass one, set agent.target_return, or learn() first (the default "
+                         "is the best return-to-go in the training data)")
+    for name, value in (("target_return", target), ("guidance_weight", weight)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise TypeError(f"{name} must be a number; got {value!r}")
+    if not np.isfinite(target):  # NaN would plan NaN actions
+        raise ValueError(f"target_return must be finite; got {target}")
+    if not (np.isfinite(weight) and weight >= 0):
+        raise ValueError(f"guidance_weight must be finite and >= 0; got {weight}")
+    return target, weight
+
+
+def warn_if_stateless(calls_in_a_row: int, state, episode_start, history: int) -> int:
+    """Warn once when a second predict call in a row comes with neither a state nor ``episode_start``: each such
+    call starts a new episode, with no history (SB3's ``evaluate_policy`` passes the state back). Returns the
+    count of such calls in a row."""
+    calls_in_a_row = calls_in_a_row + 1 if state is None and episode_start is None else 0
+    if calls_in_a_row == 2 and history > 1:
+        warnings.warn("FutureDD.predict was called twice in a row without state: each such call plans as an "
+                      "episode's first step, with no history. Pass the state that predict returns "
+                      "(`action, state = agent.predict(obs, state=state, episode_start=done)`), or "
+                      "episode_start=[True, ...] where a fresh episode is meant", UserWarning, stacklevel=3)
+    return calls_in_a_row

@@ -11,22 +11,10 @@ from dataclasses import dataclass
 
 import torch
 
-from futuredd_agent.diffusion import Denoiser, Draw, GaussianDiffusion, Inpaint
+from futuredd_agent.diffusion import GaussianDiffusion, Plan
 
 #: The denoising steps of each sampler when none are given; DDPM's are all K (None).
 DEFAULT_STEPS = {"ddpm": None, "ddim": 10, "warm": 3}
-
-
-@dataclass(frozen=True)
-class SampleRequest:
-    """One batch to plan: the denoiser, in-painting and clipping of x_0, the noise source and the plan's shape."""
-
-    denoise: Denoiser
-    inpaint: Inpaint
-    clip: Inpaint
-    draw: Draw
-    shape: tuple[int, ...]
-    temperature: float
 
 
 @dataclass(frozen=True)
@@ -36,9 +24,9 @@ class DDPM:
     steps: int
     name = "ddpm"
 
-    def sample(self, diffusion: GaussianDiffusion, request: SampleRequest, previous=None, shift=None) -> torch.Tensor:
-        r = request
-        return diffusion.ddpm(r.denoise, None, self.steps, r.inpaint, r.clip, r.temperature, r.draw, r.shape)
+    def sample(self, diffusion: GaussianDiffusion, plan: Plan, previous=None, shift=None) -> torch.Tensor:
+        return diffusion.ddpm(plan.denoise, None, self.steps, plan.inpaint, plan.clip, plan.temperature, plan.draw,
+                              plan.shape)
 
 
 @dataclass(frozen=True)
@@ -48,9 +36,9 @@ class DDIM:
     steps: int
     name = "ddim"
 
-    def sample(self, diffusion: GaussianDiffusion, request: SampleRequest, previous=None, shift=None) -> torch.Tensor:
-        r = request
-        return diffusion.ddim(r.denoise, r.shape, self.steps, r.inpaint, r.clip, r.temperature, r.draw)
+    def sample(self, diffusion: GaussianDiffusion, plan: Plan, previous=None, shift=None) -> torch.Tensor:
+        p = plan
+        return diffusion.ddim(p.denoise, p.shape, self.steps, p.inpaint, p.clip, p.temperature, p.draw)
 
 
 @dataclass(frozen=True)
@@ -62,14 +50,13 @@ class WarmStart:
     first: DDPM | DDIM
     name = "warm"
 
-    def sample(self, diffusion: GaussianDiffusion, request: SampleRequest, previous=None, shift=None) -> torch.Tensor:
+    def sample(self, diffusion: GaussianDiffusion, plan: Plan, previous=None, shift=None) -> torch.Tensor:
         if previous is None:
             raise ValueError("sampler='warm' needs the previous plans")
         shifted = torch.cat([previous[:, 1:], previous[:, -1:]], dim=1)
         if shift is not None:
             shifted = torch.where(shift[:, None, None], shifted, previous)
-        r = request
-        return diffusion.ddpm(r.denoise, shifted, self.steps, r.inpaint, r.clip, r.temperature, r.draw)
+        return diffusion.ddpm(plan.denoise, shifted, self.steps, plan.inpaint, plan.clip, plan.temperature, plan.draw)
 
 
 Sampler = DDPM | DDIM | WarmStart

@@ -1,9 +1,14 @@
-"""The help formatter of every command-line script in this repository."""
+"""What every command-line script of the repository shares: its help formatter, argument types and the parser of
+config overrides given as text."""
 
 from __future__ import annotations
 
 import argparse
 import copy
+import json
+import re
+from collections.abc import Sequence
+from typing import Any
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -34,3 +39,22 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a number above 0, got {value}")
     return value
+
+
+def parse_overrides(pairs: str | Sequence[str]) -> dict[str, Any]:
+    """Config overrides from text: ``"a=1,b=obs"`` or ``["a=1", "b=obs"]`` -> ``{"a": 1, "b": "obs"}``.
+
+    Each value is read as JSON where it parses (numbers, booleans, lists), else taken as a string; a comma splits
+    pairs only where a ``key=`` follows, so ``"unet_mults=[1,2],beta=0.1"`` holds a list.
+    """
+    items = re.split(r",(?=\s*[A-Za-z_]\w*\s*=)", pairs) if isinstance(pairs, str) else list(pairs)
+    overrides: dict[str, Any] = {}
+    for item in filter(None, (part.strip() for part in items)):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"config overrides are key=value pairs; got {item!r}")
+        try:
+            overrides[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key.strip()] = value.strip()
+    return overrides

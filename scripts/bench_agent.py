@@ -32,9 +32,8 @@ import numpy as np
 import torch
 
 from futuredd_agent import FutureDD, make_config
-from futuredd_agent.config import parse_overrides
 from futuredd_agent.data import WindowSampler
-from pomdp_envs.cli import positive_int
+from pomdp_envs.cli import parse_overrides, positive_int
 
 SAMPLERS = (("ddpm", None), ("ddim", 10), ("ddim", 5), ("warm", 5), ("warm", 3), ("warm", 2))
 

@@ -24,11 +24,10 @@ import torch
 
 import pomdp_envs  # noqa: F401  (registers the ids)
 from futuredd_agent import FutureDD
-from futuredd_agent.config import parse_overrides
 from futuredd_agent.experimental.diagnostics import latent_diagnostics, planning_diagnostics
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root
-from pomdp_envs.cli import HelpFormatter, positive_int
+from pomdp_envs.cli import HelpFormatter, parse_overrides, positive_int
 from rl_common.io import write_json
 
 

@@ -18,8 +18,7 @@ from pathlib import Path
 
 from refit import refit_run
 
-from futuredd_agent.config import parse_overrides
-from pomdp_envs.cli import HelpFormatter, positive_int
+from pomdp_envs.cli import HelpFormatter, parse_overrides, positive_int
 from rl_common.models import read_json
 
 

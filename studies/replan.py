@@ -31,8 +31,7 @@ import pomdp_envs  # noqa: F401  (registers the ids)
 from benchmarking import evaluate
 from futuredd_agent import FutureDD
 from futuredd_agent.agent import INFERENCE_SETTINGS
-from futuredd_agent.config import parse_overrides
-from pomdp_envs.cli import HelpFormatter, positive_int
+from pomdp_envs.cli import HelpFormatter, parse_overrides, positive_int
 from rl_common.io import write_json
 
 #: Config fields that planning reads and a trained agent's weights do not fix. start_padding changes training

@@ -14,7 +14,7 @@ from torch.distributions import Normal, kl_divergence
 
 from conftest import HOPPER_FULL_DIM
 from futuredd_agent import PRESETS, VARIANTS, make_config
-from futuredd_agent.config import FUTURE_OFFSET, LATENT_CLIP, FutureDDConfig, parse_overrides
+from futuredd_agent.config import FUTURE_OFFSET, LATENT_CLIP, FutureDDConfig
 from futuredd_agent.data import (
     OBS_NORMALIZERS,
     CDFNormalizer,
@@ -27,6 +27,7 @@ from futuredd_agent.diffusion import GaussianDiffusion, cosine_beta_schedule, gu
 from futuredd_agent.model import FutureDDModel, first_row_on_padding
 from futuredd_agent.nets.future import gaussian_kl
 from futuredd_agent.samplers import DDIM, DDPM, WarmStart
+from pomdp_envs.cli import parse_overrides
 
 BENCH_AGENT = load_script("scripts/bench_agent.py")
 
