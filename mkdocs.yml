@@ -19,6 +19,7 @@ nav:
       - Figure 2 under D2: results.md
       - Figure 2 in full: figure2.md
   - Studies: studies.md
+  - Architecture: architecture.md
   - API reference: api.md
 # The plots of results/figure2 reach the site through the docs/figure2-plots link; nothing else under it does.
 exclude_docs: |
