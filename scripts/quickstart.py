@@ -1,6 +1,6 @@
 """Quickstart: the whole pipeline, end to end, in a few minutes on 2 CPU cores.
 
-    python scripts/quickstart.py            # about 10 minutes on 2 cores
+    python scripts/quickstart.py            # a few minutes on 2 cores
     python scripts/quickstart.py --smoke    # a minute: tiny sizes, to check the install (CI runs it)
 
 1. collects a small Hopper medium-expert dataset from the shipped behaviour
@@ -13,7 +13,7 @@
    <out>/agents/dd: FutureDD.load reads them, scripts/enjoy.py plays them).
 
 It is a short demo run, far below the paper's training budget: its scores say
-that the pipeline works, not how the methods compare (see the README's benchmark).
+that the pipeline works, not how the methods compare (the benchmark in docs/results.md does).
 """
 
 from __future__ import annotations
@@ -33,6 +33,10 @@ from pomdp_envs.cli import HelpFormatter, positive_int
 
 TASK, KIND, MASK = "Hopper", "medium-expert", "D2"
 METHODS = ("futuredd", "dd")
+#: How the quickstart's agents plan: the warm-start sampler (the previous plan shifted, re-noised and denoised in 3
+#: steps; an episode's first step with DDIM) is about ten times DDPM's env-actions per second
+#: (``scripts/bench_agent.py``); evaluation dominates a short demo. The benchmark plans with DDPM's 20 steps.
+PLANNING = "sampler=warm"
 #: (steps of each half of medium-expert, collection envs, gradient steps, evaluation episodes, episode step
 #: limit): a full run and a smoke run. Collection plays at least one whole episode per env.
 SIZES = {"full": (30_000, 16, 1500, 5, None), "smoke": (1_000, 2, 10, 1, 20)}
@@ -63,8 +67,10 @@ def main(argv=None) -> int:
     print(f"[2/3] training {', '.join(METHODS)} for {train_steps} gradient steps each, then evaluating "
           f"{episodes} episode(s) on pomdp_envs/{TASK}-{MASK}-v0")
     version = dataset_version(TASK)  # the version build_datasets collected
+    print(f"      planning with the warm-start sampler ({PLANNING}): about ten times DDPM's speed, for a demo; the "
+          f"benchmark plans with DDPM")
     specs = [RunSpec(m, TASK, KIND, MASK, seed=0, steps=train_steps, eval_episodes=episodes, max_episode_steps=limit,
-                     dataset_version=version) for m in METHODS]
+                     dataset_version=version, config=PLANNING) for m in METHODS]
     model_dirs = {spec.run_id: agents / spec.method for spec in specs}
     outcome = run_sweep(specs, results, root, workers=args.workers, progress=not args.no_progress,
                         model_dirs=model_dirs)
@@ -91,7 +97,7 @@ def main(argv=None) -> int:
           + f", total {sum(timings.values()):.0f} s")
     print(f"\nThis was a short demo run: {train_steps} gradient steps (the paper trains 1M), {built[0].steps} dataset "
           f"steps, {episodes} evaluation episode(s) and one seed. It shows the pipeline works; it does not rank "
-          f"the methods. The README's benchmark table has the measured comparison.")
+          f"the methods. The README's Figure-2 table has the measured comparison.")
     return 0
 
 
