@@ -1,4 +1,5 @@
-"""benchmarking.report: a cell of one seed shows n=1, not a std of 0; the significance mark; the POMDP gap."""
+"""benchmarking.report: a cell of one seed shows n=1, not a std of 0; the significance mark; the POMDP gap; the
+plots of the scores and of the gap."""
 
 import pytest
 
@@ -6,9 +7,20 @@ from benchmarking.report import latent_table, markdown_table, pomdp_gap_table, w
 from benchmarking.runs import ONLINE, RunSpec
 
 
-def _record(method, kind, seed, score, mask="D2", config=""):
-    return {"spec": RunSpec(method, "Hopper", kind, mask, seed, steps=1, config=config).__dict__,
+def _record(method, kind, seed, score, mask="D2", config="", task="Hopper"):
+    return {"spec": RunSpec(method, task, kind, mask, seed, steps=1, config=config).__dict__,
             "scores": {"mean_normalized": score}}
+
+
+def _write_results(folder, records):
+    """``records`` as a results folder holds them: one JSON per run, at its run id."""
+    import json
+
+    for record in records:
+        path = RunSpec(**record["spec"]).result_path(folder)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record))
+    return folder
 
 
 def test_a_single_seed_cell_shows_n_1_and_the_note_says_so():
@@ -118,15 +130,11 @@ def test_the_latent_table_shows_each_latent_cells_mean_kl_where_runs_recorded_on
 
 
 def test_table_md_lists_which_runs_trained_on_each_fingerprint_of_a_mixed_row(tmp_path):
-    import json
-
     from benchmarking.report import render_results
 
-    for method, seed, digest in (("dd", 0, "a" * 64), ("dd", 1, "b" * 64), ("bc", 0, "b" * 64)):
-        record = {**_record(method, "medium", seed, 10.0 + seed), "dataset": {"sha256": digest}}
-        path = RunSpec(**record["spec"]).result_path(tmp_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(record))
+    _write_results(tmp_path, [{**_record(method, "medium", seed, 10.0 + seed), "dataset": {"sha256": digest}}
+                              for method, seed, digest in (("dd", 0, "a" * 64), ("dd", 1, "b" * 64),
+                                                           ("bc", 0, "b" * 64))])
     render_results(tmp_path)
     table = (tmp_path / "table.md").read_text()
     assert "**Warning: runs of these rows trained on different data**" in table
@@ -138,3 +146,114 @@ def test_report_only_of_a_folder_without_runs_names_it(tmp_path):
 
     with pytest.raises(SystemExit, match=f"no run results .* under {tmp_path / 'empty'}"):
         load_script("scripts/benchmark.py").main(["--report-only", "--out", str(tmp_path / "empty")])
+
+
+def _figure2_like():
+    """Hopper's medium and medium-expert with DD on D2 and F, BC on medium only, no FutureDD, and online SAC."""
+    records = [_record("dd", "medium", s, v) for s, v in enumerate([15.0, 25.0, 20.0])]
+    records += [_record("dd", "medium", s, v, mask="F") for s, v in enumerate([55.0, 65.0, 60.0])]
+    records += [_record("dd", "medium-expert", s, v) for s, v in enumerate([30.0, 31.0])]
+    records += [_record("dd", "medium-expert", s, v, mask="F") for s, v in enumerate([30.5, 30.0])]
+    records += [_record("bc", "medium", s, v) for s, v in enumerate([0.0, 10.0])]
+    records += [_record("sac_online", ONLINE, s, v) for s, v in enumerate([9.0, 11.0, 7.0, 8.0])]
+    return records
+
+
+def _axes():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _seed_dots(ax):
+    return {c.get_gid(): c.get_offsets() for c in ax.collections if (c.get_gid() or "").startswith("seeds:")}
+
+
+def test_the_score_plot_has_a_bar_per_method_with_runs_and_a_dot_per_run():
+    from benchmarking.report import score_axes
+
+    plt = _axes()
+    records = _figure2_like()
+    fig, ax = plt.subplots()
+    score_axes(records, ax)
+    bars = {c.get_label(): c for c in ax.containers}
+    # FutureDD has no runs: no bar, no legend entry; BC has none on medium-expert: one bar, not a bar of NaN
+    assert {label: len(c) for label, c in bars.items()} == {"DD": 2, "DD on F (full state)": 2, "BC": 1,
+                                                            "SAC (online)": 1}
+    assert [b.get_height() for b in bars["DD"]] == [20.0, 30.5]
+    assert [b.get_height() for b in bars["DD on F (full state)"]] == [60.0, 30.25]
+    assert bars["BC"][0].get_height() == 5.0
+    # DD on F is hatched, and right beside DD on D2 in the same group, on either dataset
+    width = bars["DD"][0].get_width()
+    for d2, full in zip(bars["DD"], bars["DD on F (full state)"], strict=True):
+        assert full.get_hatch() and not d2.get_hatch()
+        assert full.get_x() == pytest.approx(d2.get_x() + width)
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["medium", "medium-expert", "online\n(on the env)"]
+    assert "DD on F (full state)" in [t.get_text() for t in ax.get_legend().get_texts()]
+    # a dot per run, over its own bar
+    dots = _seed_dots(ax)
+    assert sum(len(d) for d in dots.values()) == len(records)
+    assert {gid: len(d) for gid, d in dots.items()} == {"seeds:dd:D2": 5, "seeds:dd:F": 5, "seeds:bc:D2": 2,
+                                                       "seeds:sac_online:D2": 4}
+    assert sorted(dots["seeds:bc:D2"][:, 1]) == [0.0, 10.0]
+    bc = bars["BC"][0]
+    assert all(bc.get_x() < x < bc.get_x() + bc.get_width() for x in dots["seeds:bc:D2"][:, 0])
+    plt.close(fig)
+
+
+def test_a_method_new_to_the_registry_is_plotted_under_its_label_without_plot_code(monkeypatch):
+    from benchmarking.methods import METHODS, Method
+    from benchmarking.report import score_axes
+
+    monkeypatch.setitem(METHODS, "bc_stack4", Method("BC (4 frames)", True, METHODS["bc"].build))
+    plt = _axes()
+    fig, ax = plt.subplots()
+    score_axes([_record("dd", "medium", 0, 20.0), _record("bc_stack4", "medium", 0, 12.0),
+                _record("bc_stack4", "medium", 1, 14.0)], ax)
+    assert {c.get_label(): [b.get_height() for b in c] for c in ax.containers} == {"DD": [20.0],
+                                                                                  "BC (4 frames)": [13.0]}
+    assert len(_seed_dots(ax)["seeds:bc_stack4:D2"]) == 2
+    plt.close(fig)
+
+
+def test_the_gap_plot_shows_the_gap_tables_gap_its_spread_and_shares_where_it_is_measured():
+    from matplotlib.container import BarContainer, ErrorbarContainer
+
+    from benchmarking.report import gap_axes
+
+    plt = _axes()
+    records = _figure2_like() + [_record("futuredd", "medium", s, v) for s, v in enumerate([30.0, 40.0])]
+    fig, (ax_gap, ax_share) = plt.subplots(2, 1, sharex=True)
+    assert gap_axes(records, ax_gap, ax_share) == ["hopper-medium", "hopper-medium-expert"]
+    gaps = {c.get_label(): c[0].get_height() for c in ax_gap.containers if isinstance(c, BarContainer)}
+    assert gaps == {"hopper-medium": 40.0, "hopper-medium-expert": pytest.approx(-0.25)}
+    # the error bars: ±1 standard error of the difference of the means, from the seeds (std 5 on either side)
+    spreads = [segment[:, 1] for c in ax_gap.containers if isinstance(c, ErrorbarContainer)
+               for segment in c.lines[2][0].get_segments()]
+    se = (25.0 / 3 + 25.0 / 3) ** 0.5
+    assert list(spreads[0]) == [pytest.approx(40.0 - se), pytest.approx(40.0 + se)]
+    table = pomdp_gap_table(records).splitlines()
+    assert table[2].split(" | ")[3:4] + [cell.split(" (")[0] for cell in table[2].split(" | ")[-2:]] == [
+        "40.0", "38%", "-38%"]
+    assert table[3].endswith("| – | – |")
+    shares = {c.get_label(): [b.get_height() for b in c] for c in ax_share.containers}
+    # medium-expert has no measured gap: no share bars, as the table shows none
+    assert shares == {"FutureDD": [pytest.approx(37.5)], "BC": [pytest.approx(-37.5)]}
+    plt.close(fig)
+
+
+def test_render_results_writes_a_score_plot_per_task_and_the_gap_plot(tmp_path):
+    from benchmarking.report import render_results
+
+    records = _figure2_like() + [_record("dd", "medium", 0, 12.0, task="Walker2d")]
+    out = render_results(_write_results(tmp_path / "gap", records))
+    for name in ("scores_hopper.png", "scores_walker2d.png", "pomdp_gap.png"):
+        assert (tmp_path / "gap" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert str(tmp_path / "gap" / name) in out
+    without_full = [r for r in records if r["spec"]["mask"] != "F"]
+    out = render_results(_write_results(tmp_path / "no_gap", without_full))
+    assert (tmp_path / "no_gap" / "scores_hopper.png").exists()
+    assert not (tmp_path / "no_gap" / "pomdp_gap.png").exists() and "pomdp_gap" not in out
