@@ -2,7 +2,8 @@
 FutureDD and scored by the same harness (``benchmarking.evaluate``).
 
 - ``TD3BC``: TD3+BC (alpha 2.5, observation normalization), a subclass of SB3's TD3;
-  ``TD3BC(alpha=None)`` is plain offline TD3 and ``TD3BC(alpha=0)`` behaviour cloning.
+  ``TD3BC(alpha=None)`` is plain offline TD3 and ``TD3BC(alpha=0)`` behaviour cloning; with ``frame_stack=k``
+  (any offline baseline) it acts on the last k masked observations (``baselines.frames``).
 - ``OfflineSAC``: SB3's SAC from the dataset alone.
 - ``OnlineSAC``: SB3's SAC online on the masked env, with optional frame stacking.
 

@@ -1,6 +1,7 @@
 """Offline training for SB3 off-policy algorithms: the dataset goes into an SB3 replay buffer once, the shared
 offline loop (``rl_common.learner``) calls the algorithm's own ``train`` one gradient step at a time, and no env is
-stepped. ``OfflineAlgorithm`` is a mixin placed before the SB3 class.
+stepped. ``OfflineAlgorithm`` is a mixin placed before the SB3 class; with ``frame_stack=k`` its observation is the
+last k masked observations (``baselines.frames``), stacked in the buffer and in ``predict`` alike.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
 
+from baselines.frames import check_frame_stack, frame_space, push_frame, stacked_dataset, stacked_space
 from baselines.persistence import (
     load_weights,
     read_baseline,
@@ -62,10 +64,16 @@ class OfflineAlgorithm(OfflineLearner):
     ``pomdp_envs.ObservationMask``) is the observation the model acts on; None
     takes the mask of the first dataset it learns from. It is saved with the model,
     and data or an env masked otherwise is refused.
+
+    ``frame_stack`` k > 1: the policy acts on the last k masked observations, flattened oldest first, an episode's
+    first one repeated before it; ``observation_space`` and ``mask`` stay those of one observation (the plain masked
+    env's), the dataset is stacked when the buffer is filled, and ``predict``, given plain observations, keeps the
+    stack in SB3's ``state`` (``episode_start`` restarts it), so the model plays the plain masked env.
     """
 
     def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box | None = None, *, seed: int = 0,
-                 normalize_observations: bool = True, device: str = "cpu", mask=None, **kwargs: Any):
+                 normalize_observations: bool = True, device: str = "cpu", mask=None, frame_stack: int = 1,
+                 **kwargs: Any):
         from pomdp_envs import as_mask
 
         if not isinstance(observation_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
@@ -77,15 +85,19 @@ class OfflineAlgorithm(OfflineLearner):
         if mask is not None and len(mask.kept) != observation_space.shape[0]:
             raise ValueError(f"mask keeps {len(mask.kept)} dims but observation_space has {observation_space.shape[0]}")
         self.mask = mask
-        self._constructor_kwargs = {"normalize_observations": normalize_observations, **kwargs}
+        self.frame_stack = check_frame_stack(frame_stack)
+        self._constructor_kwargs = {"normalize_observations": normalize_observations,
+                                    **({"frame_stack": frame_stack} if frame_stack != 1 else {}), **kwargs}
         # buffer_size=1: the dataset's own buffer replaces the one SB3 would allocate.
         super().__init__("MlpPolicy", env=None, seed=seed, device=device, buffer_size=1,
                          _init_setup_model=False, **kwargs)
-        self.observation_space, self.action_space, self.n_envs = observation_space, action_space, 1
+        self.frame_observation_space = observation_space
+        self.observation_space = stacked_space(observation_space, frame_stack)
+        self.action_space, self.n_envs = action_space, 1
         self._setup_model()
         self.normalize_observations = normalize_observations
-        self.obs_mean = np.zeros(observation_space.shape, dtype=np.float64)
-        self.obs_std = np.ones(observation_space.shape, dtype=np.float64)
+        self.obs_mean = np.zeros(self.observation_space.shape, dtype=np.float64)
+        self.obs_std = np.ones(self.observation_space.shape, dtype=np.float64)
         self.set_logger(Logger(folder=None, output_formats=[]))
 
     @classmethod
@@ -103,9 +115,10 @@ class OfflineAlgorithm(OfflineLearner):
         """``dataset`` (see ``dataset_arrays``), masked with ``mask`` or the model's, checked against the model."""
         data = dataset_arrays(dataset, mask if mask is not None else self.mask)
         dims = (data.observations.shape[1], data.actions.shape[1])
-        if dims != (self.observation_space.shape[0], self.action_space.shape[0]):
+        expected = (self.frame_observation_space.shape[0], self.action_space.shape[0])
+        if dims != expected:
             raise ValueError(f"dataset gives observations of {dims[0]} dims and actions of {dims[1]}; the model "
-                             f"expects {self.observation_space.shape[0]} and {self.action_space.shape[0]}")
+                             f"expects {expected[0]} and {expected[1]}")
         check_same_mask(self.mask, data.mask, "the model acts on observations masked", "the dataset")
         return data
 
@@ -118,6 +131,7 @@ class OfflineAlgorithm(OfflineLearner):
     def _setup_learning(self, data: MaskedDataset, resumed: bool) -> None:
         if self.mask is None:
             self.mask = data.mask
+        data = stacked_dataset(data, self.frame_stack)
         if self.normalize_observations and not resumed:
             self.obs_mean = data.observations.mean(axis=0)
             self.obs_std = data.observations.std(axis=0) + OBS_STD_EPS
@@ -147,10 +161,16 @@ class OfflineAlgorithm(OfflineLearner):
 
     # ---------------------------------------------------------------- acting
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """With ``frame_stack`` > 1, ``observation`` is one masked observation (per env), and the state returned is
+        the stack to pass back with the next; an observation already stacked is acted on as it is."""
         observation = np.asarray(observation)
         if not np.isfinite(observation).all():
             raise ValueError("observation contains NaN or inf")
-        return super().predict((observation - self.obs_mean) / self.obs_std, state, episode_start, deterministic)
+        if self.frame_stack == 1 or observation.shape[-1] == self.observation_space.shape[0]:
+            return super().predict((observation - self.obs_mean) / self.obs_std, state, episode_start, deterministic)
+        stack, stacked = push_frame(state, observation, episode_start, self.frame_stack)
+        actions, _ = super().predict((stacked - self.obs_mean) / self.obs_std, None, None, deterministic)
+        return actions, stack
 
     # ---------------------------------------------------------------- files
     def _saved_kwargs(self) -> dict[str, Any]:
@@ -158,15 +178,17 @@ class OfflineAlgorithm(OfflineLearner):
 
     def save(self, path: str | Path) -> None:
         save_baseline(self, path, {"kwargs": self._saved_kwargs(), "obs_mean": self.obs_mean.tolist(),
-                                   "obs_std": self.obs_std.tolist(),
+                                   "obs_std": self.obs_std.tolist(), "frame_stack": self.frame_stack,
                                    "mask": None if self.mask is None else self.mask.to_dict()})
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None):
-        """With ``env``, check its spaces, and its mask where it exposes one, against the checkpoint's."""
+        """With ``env`` (the plain masked env, also for a model that stacks frames), check its spaces, and its mask
+        where it exposes one, against the checkpoint's."""
         meta, observation_space, action_space = read_baseline(path, cls.__name__, env)
-        model = cls(observation_space, action_space, seed=meta["seed"], device=device, mask=saved_mask(meta),
-                    **meta["kwargs"])
+        frames = meta["kwargs"].get("frame_stack", 1)
+        model = cls(frame_space(observation_space, frames), action_space, seed=meta["seed"], device=device,
+                    mask=saved_mask(meta), **meta["kwargs"])
         load_weights(model, path)
         model.obs_mean, model.obs_std = np.asarray(meta["obs_mean"]), np.asarray(meta["obs_std"])
         model.num_timesteps = int(meta["num_timesteps"])

@@ -1,6 +1,7 @@
 """Baseline files, in the agent's format: ``weights.safetensors`` (the SB3
 policy's state dict) and ``baseline.json`` (class, constructor arguments,
-spaces, observation statistics). Loading rebuilds the algorithm from the JSON
+spaces, observation statistics, and ``frame_stack``, the frames its observation
+stacks, where it stacks them). Loading rebuilds the algorithm from the JSON
 and never unpickles, unlike SB3's own zip.
 """
 
@@ -14,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from baselines.frames import check_frame_stack, frame_space
 from futuredd_agent.version import __version__
 from rl_common.io import atomic_path
 from rl_common.models import (
@@ -56,18 +58,20 @@ def save_baseline(model, path: str | Path, extra: dict[str, Any]) -> None:
 
 def read_baseline(path: str | Path, expected_class: str | None = None,
                   env: gym.Env | None = None) -> tuple[dict[str, Any], gym.spaces.Box, gym.spaces.Box]:
-    """The JSON and spaces of a saved baseline, checked against ``expected_class`` and ``env``."""
+    """The JSON and spaces of a saved baseline, checked against ``expected_class`` and ``env`` (the plain env, one
+    frame of a model that stacks them)."""
     path, meta = open_saved(path, BASELINE_JSON, "baseline", FORMAT_VERSION)
     try:
         observation_space, action_space = box_from_dict(meta["observation_space"]), box_from_dict(meta["action_space"])
         saved_class = meta["class"]
-    except (KeyError, TypeError) as err:
+        frame = frame_space(observation_space, check_frame_stack(meta.get("frame_stack", 1)))
+    except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{path / BASELINE_JSON} is corrupt or not a saved baseline: {err!r}") from err
     if expected_class is not None and saved_class != expected_class:
         raise ValueError(f"{path} holds a {saved_class}, not a {expected_class}")
-    if env is not None and not same_box(observation_space, env.observation_space):
+    if env is not None and not same_box(frame, env.observation_space):
         raise ValueError(f"the env's observation space {env.observation_space} does not match the "
-                         f"checkpoint's {observation_space}")
+                         f"checkpoint's {frame}")
     check_env_mask(saved_mask(meta), env, path)
     return meta, observation_space, action_space
 

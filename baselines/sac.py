@@ -2,10 +2,10 @@
 and online on the masked env, optionally with frame stacking.
 
 ``OnlineSAC`` with ``frame_stack=k`` trains on the last k masked observations
-(Gymnasium's ``FrameStackObservation``, flattened), and its ``predict`` keeps that
-stack itself in SB3's ``state``, so it is evaluated on the plain masked env like
-every other method. (Given an observation that is already stacked, as SB3's own
-rollouts pass, it acts on it as it is.)
+(``baselines.frames.stacked_env``: Gymnasium's ``FrameStackObservation``, flattened),
+and its ``predict`` keeps that stack itself in SB3's ``state``, so it is evaluated on
+the plain masked env like every other method. (Given an observation that is already
+stacked, as SB3's own rollouts pass, it acts on it as it is.)
 """
 
 from __future__ import annotations
@@ -15,11 +15,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.wrappers import FlattenObservation, FrameStackObservation
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
+from baselines.frames import check_frame_stack, push_frame, stacked_env
 from baselines.offline import OfflineAlgorithm
 from baselines.persistence import load_weights, read_baseline, save_baseline
 from rl_common.io import recover
@@ -41,20 +41,13 @@ def _auto_entropy(action_space: gym.spaces.Box) -> float:
     return -float(np.prod(action_space.shape))
 
 
-def stacked_env(env_id: str, frame_stack: int, **kwargs) -> gym.Env:
-    env = gym.make(env_id, **kwargs)
-    return env if frame_stack == 1 else FlattenObservation(FrameStackObservation(env, frame_stack))
-
-
 class OnlineSAC(SAC):
     """SB3's SAC learning online on ``env_id`` (a masked ``pomdp_envs`` id)."""
 
     def __init__(self, env_id: str | None, frame_stack: int = 1, seed: int = 0, device: str = "cpu",
                  learning_starts: int = 10_000, _spaces: tuple[gym.spaces.Box, gym.spaces.Box] | None = None,
                  **kwargs: Any):
-        if not isinstance(frame_stack, int) or frame_stack < 1:
-            raise ValueError(f"frame_stack must be a positive integer; got {frame_stack!r}")
-        self.env_id, self.frame_stack = env_id, frame_stack
+        self.env_id, self.frame_stack = env_id, check_frame_stack(frame_stack)
         self._constructor_kwargs = {"learning_starts": learning_starts, **kwargs}
         if _spaces:
             kwargs.setdefault("target_entropy", _auto_entropy(_spaces[1]))
@@ -65,7 +58,6 @@ class OnlineSAC(SAC):
             self.observation_space, self.action_space = _spaces
             self.n_envs = 1
             self._setup_model()
-        self.frame_dim = self.observation_space.shape[0] // frame_stack
 
     def learn(self, total_timesteps: int, callback=None, progress_bar: bool = False,
               checkpoint_dir: str | Path | None = None, resume: bool = False, checkpoint_every: int = 10_000,
@@ -95,21 +87,10 @@ class OnlineSAC(SAC):
         return self
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        obs = np.asarray(observation, dtype=np.float64)
-        if self.frame_stack == 1 or obs.shape[-1] == self.observation_space.shape[0]:
+        if self.frame_stack == 1 or np.shape(observation)[-1] == self.observation_space.shape[0]:
             return super().predict(observation, state, episode_start, deterministic)
-        single = obs.ndim == 1
-        obs = obs.reshape(-1, self.frame_dim)
-        if state is None:
-            stack = np.repeat(obs[:, None], self.frame_stack, axis=1)
-        else:
-            stack = np.roll(np.asarray(state, dtype=np.float64), -1, axis=1)
-            stack[:, -1] = obs
-        if episode_start is not None:  # like FrameStackObservation's "reset" padding
-            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-            stack[starts] = obs[starts, None]
-        flat = stack.reshape(len(obs), -1)
-        actions, _ = super().predict(flat[0] if single else flat, None, None, deterministic)
+        stack, stacked = push_frame(state, observation, episode_start, self.frame_stack)
+        actions, _ = super().predict(stacked, None, None, deterministic)
         return actions, stack
 
     def _saved_kwargs(self) -> dict[str, Any]:
@@ -123,11 +104,7 @@ class OnlineSAC(SAC):
     def load(cls, path: str | Path, device: str = "cpu", env: gym.Env | None = None) -> OnlineSAC:
         """With ``env`` (the plain masked env, unstacked), check its observation size, and its mask where it
         exposes one against the mask of the env the model learned on."""
-        meta, observation_space, action_space = read_baseline(path, cls.__name__)
-        frame = observation_space.shape[0] // meta["frame_stack"]
-        if env is not None and env.observation_space.shape != (frame,):
-            raise ValueError(f"the env's observation space {env.observation_space} does not match the checkpoint's "
-                             f"frames of {frame} dims")
+        meta, observation_space, action_space = read_baseline(path, cls.__name__, env)
         if env is not None and env_mask(env) is not None:
             from pomdp_envs import get_mask
 

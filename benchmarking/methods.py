@@ -76,6 +76,9 @@ METHODS: dict[str, Method] = {
     "td3": Method("TD3 (offline)", True, _td3bc(alpha=None)),
     "sac": Method("SAC (offline)", True, _offline_sac),
     "bc": Method("BC", True, _td3bc(alpha=0.0, policy_delay=1)),
+    # TD3+BC and BC on the last 4 masked observations, the planners' history, padded as they pad it.
+    "td3bc_stack4": Method("TD3+BC (4 frames)", True, _td3bc(frame_stack=4)),
+    "bc_stack4": Method("BC (4 frames)", True, _td3bc(alpha=0.0, policy_delay=1, frame_stack=4)),
     "sac_online": Method("SAC (online)", False, _online_sac(1)),
     "sac_online_stack4": Method("SAC (online, 4 frames)", False, _online_sac(4)),
 }

@@ -14,6 +14,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from baselines import TD3BC, OfflineSAC, OnlineSAC
+from baselines.frames import stacked_dataset
 from baselines.offline import OBS_STD_EPS, replay_buffer_from
 from benchmarking import evaluate
 from benchmarking.methods import DIFFUSION_METHODS, METHODS, train_method
@@ -37,7 +38,8 @@ def test_offline_baseline_trains_evaluates_saves_and_loads(name, tiny_hopper, tm
     loaded = type(model).load(tmp_path / name)
     obs = data.observations[:7]
     np.testing.assert_array_equal(_actions(model, obs), _actions(loaded, obs))
-    np.testing.assert_allclose(loaded.obs_std, data.observations.std(axis=0) + OBS_STD_EPS)
+    stacked = stacked_dataset(data, model.frame_stack)  # the data itself, but for the stacked baselines
+    np.testing.assert_allclose(loaded.obs_std, stacked.observations.std(axis=0) + OBS_STD_EPS)
 
 
 def test_buffer_holds_every_transition_scaled_like_sb3(tiny_hopper):
