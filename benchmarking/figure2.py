@@ -22,6 +22,9 @@ DIFFUSION_STEPS = 10_000
 #: The TD baselines at their own budget, which they need to converge.
 BASELINES = ("td3bc", "bc")
 BASELINE_STEPS = 100_000
+#: TD3+BC and BC on the planners' history of 4 masked observations, at the baselines' budget, after each seed's
+#: other offline runs: the grid without them keeps its order.
+STACKED_BASELINES = ("td3bc_stack4", "bc_stack4")
 #: DD on the full state: the upper reference of the POMDP gap, on the first FULL_STATE_SEEDS seeds.
 FULL_STATE_MASK = "F"
 FULL_STATE_SEEDS = 3
@@ -32,7 +35,8 @@ ONLINE_STEPS = 100_000
 
 def figure2_specs(tasks: Sequence[str] = TASKS, seeds: Sequence[int] = SEEDS) -> list[RunSpec]:
     """Every run of the grid, for each seed: each task's diffusion runs, its baselines, then DD on the full
-    state; the online runs last. Each task's datasets are its current version."""
+    state, and after every task's, the stacked baselines'; the online runs last. Each task's datasets are its
+    current version."""
     versions = {task: dataset_version(task) for task in tasks}
 
     def runs(task, seed, methods, mask, steps):
@@ -46,6 +50,8 @@ def figure2_specs(tasks: Sequence[str] = TASKS, seeds: Sequence[int] = SEEDS) ->
             offline += runs(task, seed, BASELINES, MASK, BASELINE_STEPS)
             if seed < FULL_STATE_SEEDS:
                 offline += runs(task, seed, ["dd"], FULL_STATE_MASK, DIFFUSION_STEPS)
+        for task in tasks:
+            offline += runs(task, seed, STACKED_BASELINES, MASK, BASELINE_STEPS)
     online = [RunSpec(ONLINE_METHOD, task, ONLINE, MASK, seed, ONLINE_STEPS, EPISODES)
               for seed in seeds for task in tasks]
     return offline + online

@@ -2,6 +2,7 @@
 
     python scripts/compare_runs.py results/figure2 runs/benchmark --out runs/benchmark/compare.md
     python scripts/compare_runs.py results/figure2 --methods dd futuredd --seeds 1 2 3 4
+    python scripts/compare_runs.py results/figure2 --methods bc bc_stack4   # BC on 1 frame against BC on 4
 
 A cell is a dataset row and a method; the runs of folder B are set against folder A's runs of the same row, method
 and steps, whatever config overrides either has (so ``results/figure2``'s DD, with none, meets

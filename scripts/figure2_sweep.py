@@ -5,6 +5,7 @@ seed-major sweep.
     python scripts/figure2_sweep.py --finish-by 17:40 ...   # start no run that would end after 17:40
     python scripts/figure2_sweep.py --left                   # what is left, by method and mask
     python scripts/figure2_sweep.py --methods futuredd --tasks HalfCheetah --kinds medium-expert --seeds 1 2 3 4
+    python scripts/figure2_sweep.py --methods td3bc_stack4 bc_stack4   # the 4-frame TD3+BC and BC alone
 
 Rerun the same line to resume: finished runs are skipped and a cut-off run resumes from its
 checkpoint. Absent datasets are collected first; the table and plots are rendered at the end.
@@ -16,7 +17,16 @@ import argparse
 import sys
 from collections import Counter
 
-from benchmarking.figure2 import BASELINES, DIFFUSION, KINDS, ONLINE_METHOD, SEEDS, TASKS, figure2_specs
+from benchmarking.figure2 import (
+    BASELINES,
+    DIFFUSION,
+    KINDS,
+    ONLINE_METHOD,
+    SEEDS,
+    STACKED_BASELINES,
+    TASKS,
+    figure2_specs,
+)
 from benchmarking.runs import finished
 from benchmarking.sweep import BACKENDS, add_finish_by, collect_missing, sweep_and_report
 from pomdp_envs.cli import HelpFormatter, positive_int
@@ -26,7 +36,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
-    methods = (*DIFFUSION, *BASELINES, ONLINE_METHOD)
+    methods = (*DIFFUSION, *BASELINES, *STACKED_BASELINES, ONLINE_METHOD)
     parser.add_argument("--methods", nargs="+", default=list(methods), choices=methods,
                         help="only these methods' runs of the grid (DD on F with dd), e.g. the baselines alone "
                              "while a change to the diffusion methods is being decided")

@@ -111,3 +111,13 @@ def test_runs_of_different_steps_meet_only_when_asked(tmp_path):
     assert rows[1]["diff"] == pytest.approx(10.0) and rows[1]["p_b_above"] < 0.01
     assert "| A: DD, B: BC (A 100 steps, B 1000 steps) |" in compare.markdown(rows, tmp_path)
     assert compare.parse_args([str(tmp_path), "--methods", "dd", "bc", "--any-steps"]).any_steps
+
+
+def test_a_stacked_baseline_meets_its_one_frame_method(tmp_path):
+    write_runs(tmp_path, "bc", {0: 10.0, 1: 12.0, 2: 11.0})
+    write_runs(tmp_path, "bc_stack4", {0: 20.0, 1: 22.0, 2: 21.0})
+    [row] = compare.comparisons(tmp_path, methods=("bc", "bc_stack4"))
+    assert row["diff"] == 10.0 and row["seeds"] == [0, 1, 2]
+    assert "| A: BC, B: BC (4 frames) (100 steps) |" in compare.markdown([row], tmp_path)
+    assert compare.parse_args([str(tmp_path), "--methods", "td3bc", "td3bc_stack4"]).methods == ["td3bc",
+                                                                                                "td3bc_stack4"]

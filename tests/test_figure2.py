@@ -16,7 +16,7 @@ RESULTS = Path(__file__).resolve().parent.parent / "results" / "figure2"
 def test_the_grid_is_seed_major_with_full_state_dd_on_three_seeds_and_the_online_row_last():
     specs = figure2.figure2_specs()
     cells = len(figure2.TASKS) * len(figure2.KINDS)
-    offline_per_seed = cells * (len(figure2.DIFFUSION) + len(figure2.BASELINES))
+    offline_per_seed = cells * (len(figure2.DIFFUSION) + len(figure2.BASELINES) + len(figure2.STACKED_BASELINES))
     assert len(specs) == (len(figure2.SEEDS) * offline_per_seed + figure2.FULL_STATE_SEEDS * cells
                           + len(figure2.SEEDS) * len(figure2.TASKS))
     assert len({s.run_id for s in specs}) == len(specs)
@@ -27,8 +27,22 @@ def test_the_grid_is_seed_major_with_full_state_dd_on_three_seeds_and_the_online
     assert {s.method for s in full} == {"dd"} and {s.seed for s in full} == set(range(figure2.FULL_STATE_SEEDS))
     steps = Counter((s.method, s.steps) for s in offline)
     assert {m for m, n in steps if n == figure2.DIFFUSION_STEPS} == set(figure2.DIFFUSION)
-    assert {m for m, n in steps if n == figure2.BASELINE_STEPS} == set(figure2.BASELINES)
+    assert {m for m, n in steps if n == figure2.BASELINE_STEPS} == {*figure2.BASELINES, *figure2.STACKED_BASELINES}
     assert all(s.eval_episodes == figure2.EPISODES and s.preset == "cpu" and not s.config for s in specs)
+
+
+def test_the_stacked_baselines_come_after_each_seeds_other_offline_runs_in_every_d2_cell():
+    """So that the grid without them keeps its order, and the stacked runs alone are seed-major."""
+    specs = [s for s in figure2.figure2_specs() if s.kind != ONLINE]
+    stacked = [s for s in specs if s.method in figure2.STACKED_BASELINES]
+    assert len(stacked) == len(figure2.SEEDS) * len(figure2.TASKS) * len(figure2.KINDS) * 2
+    assert {(s.mask, s.steps) for s in stacked} == {(figure2.MASK, figure2.BASELINE_STEPS)}
+    assert [s.seed for s in stacked] == sorted(s.seed for s in stacked)
+    for seed in figure2.SEEDS:
+        others = [i for i, s in enumerate(specs) if s.seed == seed and s.method not in figure2.STACKED_BASELINES]
+        ours = [i for i, s in enumerate(specs) if s.seed == seed and s.method in figure2.STACKED_BASELINES]
+        assert max(others) < min(ours) and max(ours) - min(ours) == len(ours) - 1
+        assert {s.row for s in specs if s.seed == seed and s.method == "td3bc"} == {specs[i].row for i in ours}
 
 
 def test_every_committed_figure2_result_is_a_finished_run_of_the_grid():

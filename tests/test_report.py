@@ -138,3 +138,20 @@ def test_report_only_of_a_folder_without_runs_names_it(tmp_path):
 
     with pytest.raises(SystemExit, match=f"no run results .* under {tmp_path / 'empty'}"):
         load_script("scripts/benchmark.py").main(["--report-only", "--out", str(tmp_path / "empty")])
+
+
+def test_the_stacked_baselines_join_the_table_the_plot_and_the_gaps_share_columns_after_their_one_frame_ones(
+        tmp_path):
+    from benchmarking.report import bar_chart
+
+    records = [_record("dd", "medium", s, v, mask="F") for s, v in enumerate([55.0, 65.0])]
+    for method, scores in (("dd", [15.0, 25.0]), ("bc_stack4", [30.0, 40.0]), ("td3bc_stack4", [20.0, 30.0]),
+                           ("bc", [10.0, 20.0]), ("td3bc", [16.0, 26.0])):
+        records += [_record(method, "medium", s, v) for s, v in enumerate(scores)]
+    assert markdown_table(records).splitlines()[0] == ("| dataset | DD | TD3+BC | BC | TD3+BC (4 frames) | "
+                                                       "BC (4 frames) |")
+    gap = pomdp_gap_table(records).splitlines()
+    assert gap[0].endswith("| share closed: TD3+BC | share closed: BC | share closed: TD3+BC (4 frames) | "
+                           "share closed: BC (4 frames) |")
+    assert gap[2].startswith("| hopper-medium | 60.0 ± 7.1 | 20.0 ± 7.1 | 40.0 | 0.015 | 2% ") and "| 38% (p" in gap[2]
+    assert bar_chart(records, tmp_path / "scores.png").stat().st_size > 0
