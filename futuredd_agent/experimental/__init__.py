@@ -1,0 +1,1 @@
+"""Variants beyond the paper that are not part of the ``paper`` or ``cpu`` presets."""
