@@ -55,6 +55,12 @@ def _json(path: Path, record: dict) -> None:
     path.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
+def _thin(curve: list[dict], points: int = 30) -> list[dict]:
+    """About ``points`` entries of a training curve, its last always among them."""
+    kept = curve[:: max(1, len(curve) // points)]
+    return kept if kept[-1] is curve[-1] else kept + curve[-1:]
+
+
 def _fmt(value, digits=4) -> str:
     return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
 
@@ -64,15 +70,16 @@ def write_table(out: Path) -> str:
     records = [json.loads(p.read_text()) for p in sorted(out.glob("stage*_*.json"))]
     lines = ["# Two-stage latent: gate diagnostics (held-out episodes)", "",
              "## Stage 1: future VAE", "",
-             "| variant | overrides | steps | seed | info (nats) | KL(q‖p) | KL(q‖N(0,I)) | MSE decode μ_q | "
-             "MSE decode μ_p | MSE regression | gate 1 | wall (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| variant | overrides | steps | seed | final KL weight | info (nats) | KL(q‖p) | KL(q‖N(0,I)) | "
+             "MSE decode μ_q | MSE decode μ_p | MSE regression | gate 1 | wall (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         if r["stage"] != 1:
             continue
         m = r["metrics"]
         lines.append(f"| {r['variant']} | {json.dumps(r['overrides']) if r['overrides'] else '—'} | {r['steps']} | "
-                     f"{r['seed']} | {m['gaussian_information']:.2f} | {m['kl_prior']:.2f} | {m['kl_standard']:.2f} | "
+                     f"{r['seed']} | {m['kl_weight_final']:.2f} | {m['gaussian_information']:.2f} | "
+                     f"{m['kl_prior']:.2f} | {m['kl_standard']:.2f} | "
                      f"{m['mse_encoder_mean']:.4f} | {m['mse_prior_mean']:.4f} | "
                      f"{_fmt(r['metrics'].get('mse_regression'))} | {'pass' if r['gate']['passed'] else 'FAIL'} | "
                      f"{r['wall_s']:.0f} |")
@@ -147,9 +154,10 @@ def main(argv=None) -> int:
     regression_curve = ts.train_regression(regression, train_sampler, args.steps, args.seed, config, progress)
     metrics = ts.evaluate_vae(vae, batches, args.seed)
     metrics["mse_regression"] = ts.evaluate_regression(regression, batches, config)
+    metrics["kl_weight_final"] = float(vae.log_kl_weight.exp())
     gate = ts.gate1(metrics)
     record = {**common, "stage": 1, "steps": args.steps, "metrics": metrics, "gate": gate,
-              "curve": curve[:: max(1, len(curve) // 30)] + curve[-1:],
+              "curve": _thin(curve),
               "regression_curve": regression_curve[-1:], "wall_s": time.time() - start}
     _json(out / f"stage1_{args.variant}.json", record)
     print(f"stage 1 [{args.variant}]: info {metrics['gaussian_information']:.2f} nats, KL(q||p) "
@@ -171,7 +179,7 @@ def main(argv=None) -> int:
     metrics2 = ts.evaluate_stage2(vae, mixture, regression, batches, config.samples, args.seed)
     gate_2 = ts.gate2(metrics2)
     _json(stale, {**common, "stage": 2, "steps": steps2, "stage1_steps": args.steps, "metrics": metrics2,
-                  "gate": gate_2, "curve": mixture_curve[:: max(1, len(mixture_curve) // 30)] + mixture_curve[-1:],
+                  "gate": gate_2, "curve": _thin(mixture_curve),
                   "wall_s": time.time() - start})
     print(f"stage 2 [{args.variant}]: {json.dumps({k: round(v, 5) for k, v in metrics2.items()})}: gate 2 "
           f"{'pass' if gate_2['passed'] else 'FAIL'} {gate_2['checks']}")

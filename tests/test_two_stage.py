@@ -2,6 +2,7 @@
 diagnostics measure what they claim, and both stages learn what they are built for."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -159,3 +160,18 @@ def test_stage2_diagnostics_order_their_choices(trained):
     assert m["mse_mixture_best_by_mse"] <= m["mse_mixture_best_by_likelihood"] + 1e-9
     assert m["mse_mixture_best_by_mse"] < m["mse_mixture_single"]
     assert m["mse_encoder_mean"] == pytest.approx(ts.evaluate_vae(vae, batches)["mse_encoder_mean"], rel=1e-5)
+
+
+def test_a_kl_target_raises_the_weight_only_while_the_kl_exceeds_it():
+    episodes = _switching_episodes(6, 30, seed=1)
+    sampler = WindowSampler(episodes, SMALL.window_config(), _identity(2), _identity(2))
+    for target, rises in ((0.0, True), (1e6, False)):
+        torch.manual_seed(0)
+        vae = ts.FutureVAE(2, 2, replace(SMALL, beta=1.0, kl_target=target, kl_target_rate=0.1))
+        curve = ts.train_vae(vae, sampler, 20, seed=0, log_every=20)
+        assert (float(vae.log_kl_weight.exp()) > 1.5) == rises
+        assert float(vae.log_kl_weight.exp()) >= 1.0 and curve[-1]["kl_weight"] >= 1.0
+    vae.eval()
+    before = float(vae.log_kl_weight)
+    vae.loss(sampler.sample(4, np.random.default_rng(0)))
+    assert float(vae.log_kl_weight) == before  # evaluation never moves it

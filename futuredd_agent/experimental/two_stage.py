@@ -44,6 +44,10 @@ class TwoStageConfig:
     hidden: int = 256  # width of the decoder, priors and regression (two hidden layers each)
     beta: float = 1.0  # weight of KL(q || p) in the ELBO; 1 is the ELBO itself
     free_nats: float = 0.0  # a batch-mean KL(q || p) below this many nats per row is not penalized
+    # With a target: KL(q || p) <= kl_target nats per row as a constraint, its weight raised from beta (never below
+    # it) by dual ascent on log weight, kl_target_rate per step and nat of excess.
+    kl_target: float | None = None
+    kl_target_rate: float = 0.01
     decode_actions: bool = False  # the decoder also predicts a_{t+1..t+L}
     decoder_log_std_min: float = -6.0  # the decoder's learned per-output log sigma (normalized units) is clamped
     decoder_log_std_max: float = 1.0
@@ -166,6 +170,7 @@ class FutureVAE(nn.Module):
                                      config.future_length, config.hidden,
                                      (config.decoder_log_std_min, config.decoder_log_std_max))
         self.prior = GaussianMLP((config.prior_history + 1) * obs_dim, config.latent_dim, config.hidden)
+        self.register_buffer("log_kl_weight", torch.tensor(math.log(config.beta)))
 
     def rows(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The batch's real rows, flattened to (N, ...), with q's ``mu_q``/``log_std_q`` and the decoder's
@@ -187,18 +192,24 @@ class FutureVAE(nn.Module):
         return out
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        """-ELBO per row: the decoder's NLL of the future at z ~ q plus beta * KL(q || p), free nats floored."""
+        """-ELBO per row: the decoder's NLL of the future at z ~ q plus beta * KL(q || p), free nats floored; with
+        a ``kl_target`` the weight is the constraint's multiplier, updated here in training mode."""
         r = self.rows(batch)
         z = r["mu_q"] + r["log_std_q"].exp() * torch.randn_like(r["mu_q"])
         predicted = self.decoder(r["obs"], z)
         nll = self.decoder.nll(predicted, r["target"], r["target_valid"]).mean()
         mu_p, log_std_p = self.prior(r["history"])
         kl = gaussian_kl(r["mu_q"], r["log_std_q"], mu_p, log_std_p).sum(-1).mean()
-        total = nll + self.config.beta * kl.clamp_min(self.config.free_nats)
+        cfg = self.config
+        weight = float(self.log_kl_weight.exp())
+        total = nll + weight * kl.clamp_min(cfg.free_nats)
+        if cfg.kl_target is not None and self.training:
+            step = cfg.kl_target_rate * (float(kl.detach()) - cfg.kl_target)
+            self.log_kl_weight.copy_((self.log_kl_weight + step).clamp_min(math.log(cfg.beta)))
         obs_dim = r["future"].shape[-1]
         mse = masked_mse(predicted[..., :obs_dim], r["future"], r["target_valid"][..., :obs_dim])
         return total, {"loss": float(total.detach()), "nll": float(nll.detach()), "kl_prior": float(kl.detach()),
-                       "mse": float(mse.detach())}
+                       "mse": float(mse.detach()), "kl_weight": weight}
 
 
 class MixturePrior(nn.Module):
