@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     progress = not args.no_progress
     common = {"variant": args.variant, "overrides": overrides, "config": config.to_dict(), "seed": args.seed,
               "dataset_id": args.dataset, "mask": args.mask, "held_out": args.held_out,
-              "split_seed": args.split_seed, "eval_windows": args.eval_windows, "eval_seed": args.seed + 1,
+              "split_seed": args.split_seed, "eval_windows": args.eval_windows, "eval_seed": args.split_seed + 1,
               "command": "python studies/two_stage_gates.py " + " ".join(sys.argv[1:] if argv is None else argv),
               "torch_threads": torch.get_num_threads(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
 
@@ -139,7 +139,8 @@ def main(argv=None) -> int:
     window_config = config.window_config()
     train_sampler = WindowSampler(train, window_config, obs_normalizer, action_normalizer)
     test_sampler = WindowSampler(test, window_config, obs_normalizer, action_normalizer)
-    batches = ts.fixed_batches(test_sampler, args.eval_windows, args.seed + 1)
+    # one held-out set for every training seed
+    batches = ts.fixed_batches(test_sampler, args.eval_windows, args.split_seed + 1)
     common.update(fingerprint=fingerprint, train_episodes=len(train.actions), test_episodes=len(test.actions),
                   train_transitions=train.n_transitions, test_transitions=test.n_transitions)
     obs_dim, action_dim = episodes.obs_dim, episodes.action_dim
