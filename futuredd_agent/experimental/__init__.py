@@ -3,7 +3,8 @@ Diffuser (docs/studies.md), and each still runs from the study scripts.
 
 ``StudyConfig`` adds their fields to the core config; ``StudyModel`` overrides one method of the core model per
 mechanism (the future term, the diffusion loss, the prior, the planning latent, the inverse dynamics);
-``StudyFutureDD`` is the agent that builds them, and refits a prior on a trained encoder.
+``StudyFutureDD`` is the agent that builds them, and refits a prior on a trained encoder. ``two_stage`` holds a
+future VAE trained first and frozen, and an expressive prior over its codes (``docs/two_stage.md``).
 """
 
 from futuredd_agent.experimental.agent import PRIOR_FIELDS, StudyFutureDD
