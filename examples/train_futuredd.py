@@ -23,7 +23,7 @@ from futuredd_agent import FutureDD
 
 #: A network small enough to train in seconds (--tiny): any config field can be overridden like this.
 TINY = dict(horizon=8, history=2, future_length=4, unet_dim=8, unet_mults=(1, 2), encoder_embed=16, encoder_heads=2,
-            prior_hidden=16, inverse_hidden=32, batch_size=8, diffusion_steps=5, ddim_steps=2, ema_start=4)
+            prior_hidden=16, inverse_hidden=32, batch_size=8, diffusion_steps=5, ema_start=4)
 
 parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("--tiny", action="store_true", help="collect a tiny dataset and train a tiny net briefly")

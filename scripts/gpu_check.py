@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_agent import random_episodes  # noqa: E402
 
 from futuredd_agent import FutureDD  # noqa: E402
+from futuredd_agent.persistence import weights  # noqa: E402
 from pomdp_envs.cli import HelpFormatter  # noqa: E402
 
 
@@ -100,7 +101,7 @@ def main(argv=None) -> dict:
                           resume=True)
             figures["resumed_at_step"] = resumed.num_timesteps
             # resume trained no step more: it holds the checkpoint's weights (model and EMA, as save writes them)
-            trained, restored = agent._weights(), resumed._weights()
+            trained, restored = weights(agent), weights(resumed)
             figures["resumed_weights_match"] = trained.keys() == restored.keys() and all(
                 torch.equal(trained[k], restored[k]) for k in trained)
             agent.save(tmp / variant)

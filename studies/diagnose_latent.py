@@ -5,7 +5,7 @@
     python studies/diagnose_latent.py --train-steps 2000 --set beta=0.001 --save runs/beta0001 \
         --dataset pomdp/hopper/medium-v0 --env pomdp_envs/Hopper-D2-v0 --episodes 5
 
-Prints the statistics of ``futuredd_agent.diagnostics.latent_diagnostics`` (see
+Prints the statistics of ``futuredd_agent.experimental.diagnostics.latent_diagnostics`` (see
 its docstring for how to read them; a DD agent has none) and of
 ``planning_diagnostics`` (for DD too), both on ``--windows`` training windows,
 and, with ``--episodes``, the agent's normalized score on the masked env; writes
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 import pomdp_envs  # noqa: F401  (registers the ids)
-from futuredd_agent import FutureDD
+from futuredd_agent.experimental import StudyFutureDD as FutureDD  # loads core and study agents alike
 from futuredd_agent.experimental.diagnostics import latent_diagnostics, planning_diagnostics
 from offline_data.loading import load_masked
 from offline_data.minari_write import minari_root

@@ -20,7 +20,7 @@ from pathlib import Path
 from statistics import mean
 from typing import Any
 
-from futuredd_agent.config import FutureDDConfig
+from futuredd_agent.experimental import StudyConfig
 from pomdp_envs.cli import HelpFormatter
 from rl_common.io import atomic_path, write_json
 
@@ -64,7 +64,7 @@ def group_reports(paths) -> dict[str, list[dict[str, Any]]]:
             if made_by in seen:
                 raise ValueError(f"{path} repeats {seen[made_by]} ({made_by}): each agent is one seed of a row")
             seen[made_by] = Path(path)
-        config = {**FutureDDConfig().to_dict(), **report["config"]}  # a field newer than the report: its default
+        config = {**StudyConfig().to_dict(), **report["config"]}  # a field newer than the report: its default
         key = json.dumps([report["dataset"], report["env"], report.get("mask"), report["planning"].get("n_windows"),
                           config], sort_keys=True)
         by_config.setdefault(key, (re.sub(r"_seed\d+$", "", Path(path).stem), []))[1].append(report)

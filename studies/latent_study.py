@@ -10,7 +10,7 @@ source of truth) is trained on each dataset with each seed through the
 benchmark (``benchmarking.run_sweep``: one JSON per run in the benchmark's
 format, the same evaluation episodes for every method, resumable), its agent
 saved under ``--agents``. Every FutureDD agent is then diagnosed
-(``futuredd_agent.diagnostics.latent_diagnostics``, one JSON per run under
+(``futuredd_agent.experimental.diagnostics.latent_diagnostics``, one JSON per run under
 ``--out/diagnostics``). ``table.md`` holds, per dataset and configuration, the
 normalized score (mean ± std over seeds), the one-sided Welch t-test p-value of
 the configuration against DD (H1: its mean is higher), and the diagnostics
@@ -91,7 +91,7 @@ def config_name(record: dict) -> str:
 def diagnose(spec: RunSpec, out: Path, agents: Path, datasets_root) -> None:
     import torch
 
-    from futuredd_agent import FutureDD
+    from futuredd_agent.experimental import StudyFutureDD as FutureDD  # loads core and study agents alike
     from futuredd_agent.experimental.diagnostics import latent_diagnostics, planning_diagnostics
 
     path = out / "diagnostics" / f"{spec.run_id}.json"
@@ -180,10 +180,10 @@ def _diagnostics_table(out: Path) -> list[str]:
                 encoder_z += "" if len(oracle) == len(runs) else f" ({len(oracle)} runs)"
             lines.append(f"| {row} | {name} | {len(runs)} | {eps} | " + " | ".join(f"{m:.4f}" for m in means)
                          + f" | {encoder_z} |")
-        lines += ["", "Planning diagnostics (`futuredd_agent.diagnostics.planning_diagnostics`) on 256 training "
-                  "windows per run, planning (EMA) networks, normalized units, averaged over runs; the plans' history "
-                  "rows hold the prior's z, as planning has, and in the last column the encoder's, which has seen the "
-                  "future (the prior gap's cost; – where no history z is in-painted).", ""]
+        lines += ["", "Planning diagnostics (`futuredd_agent.experimental.diagnostics.planning_diagnostics`) on 256 "
+                  "training windows per run, planning (EMA) networks, normalized units, averaged over runs; the plans' "
+                  "history rows hold the prior's z, as planning has, and in the last column the encoder's, which has "
+                  "seen the future (the prior gap's cost; – where no history z is in-painted).", ""]
     if not stats:
         return lines
     lines += ["| dataset | configuration | runs | KL(q ‖ N(0, I)), nats | std of the encoder's mean | inverse MSE, "

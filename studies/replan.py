@@ -29,8 +29,8 @@ import torch
 
 import pomdp_envs  # noqa: F401  (registers the ids)
 from benchmarking import evaluate
-from futuredd_agent import FutureDD
-from futuredd_agent.agent import INFERENCE_SETTINGS
+from futuredd_agent.experimental import StudyFutureDD as FutureDD  # loads core and study agents alike
+from futuredd_agent.persistence import INFERENCE_SETTINGS
 from pomdp_envs.cli import HelpFormatter, parse_overrides, positive_int
 from rl_common.io import write_json
 

@@ -43,7 +43,7 @@ def evaluate_samplers(spec: RunSpec, out: Path, agents: Path, datasets_root) -> 
     """Every sampler but DDPM (the benchmark's own evaluation) on the run's saved agent."""
     import torch
 
-    from futuredd_agent import FutureDD
+    from futuredd_agent.experimental import StudyFutureDD as FutureDD  # loads core and study agents alike
 
     torch.set_num_threads(1)
 

@@ -52,7 +52,7 @@ def _evaluate(spec: RunSpec, agents: Path, weight: float, target: float, episode
     import torch
 
     from benchmarking.harness import evaluate
-    from futuredd_agent import FutureDD
+    from futuredd_agent.experimental import StudyFutureDD as FutureDD  # loads core and study agents alike
 
     torch.set_num_threads(1)
     agent = FutureDD.load(agents / spec.run_id)
@@ -112,7 +112,7 @@ def apply_one(record: dict, agents: Path, apply_dir: Path, point: tuple[float, f
               root) -> None:
     """Re-evaluate one run at ``point``; at the agent's own setting, reuse its benchmark scores, which
     re-evaluation reproduces exactly (the same agent, episodes and seeds)."""
-    from futuredd_agent import FutureDD
+    from futuredd_agent.experimental import StudyFutureDD as FutureDD  # loads core and study agents alike
 
     spec = RunSpec(**record["spec"])
     path = spec.result_path(apply_dir)

@@ -4,15 +4,15 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from futuredd_agent.diagnostics import (
+
+from futuredd_agent import FutureDD
+from futuredd_agent.data import WindowSampler
+from futuredd_agent.experimental.diagnostics import (
     known_when_planning,
     latent_diagnostics,
     planning_diagnostics,
     probed_noise_levels,
 )
-
-from futuredd_agent import FutureDD
-from futuredd_agent.data import WindowSampler
 
 
 def trained_agent(episodes, **overrides) -> FutureDD:

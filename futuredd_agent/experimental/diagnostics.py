@@ -174,7 +174,7 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
         "inverse_on_data_mse": float(((on_data - data_action) ** 2).mean(-1)[has_action].mean()),
         "n_windows": n_windows,
     }
-    if cfg.uses_latent and cfg.inpaints_latent:
+    if cfg.uses_latent and getattr(cfg, "inpaints_latent", cfg.uses_latent):
         past_mu = first_row_on_padding(model.encode(known_when_planning(batch, c, FUTURE_OFFSET))[0],
                                        batch["row_padding"])
         for name, z in (("plan_with_encoder_z", mu_q), ("plan_with_past_encoder_z", past_mu)):

@@ -15,8 +15,7 @@ from benchmarking.runs import RunSpec, finished  # noqa: E402
 from benchmarking.sweep import run_sweep  # noqa: E402
 from futuredd_agent import FutureDD  # noqa: E402
 
-TINY_DD = ("horizon=8,history=2,unet_dim=8,diffusion_steps=5,ddim_steps=2,inverse_hidden=32,batch_size=8,"
-           "ema_start=4,ema_every=2,checkpoint_every=5")
+TINY_DD = "horizon=8,history=2,unet_dim=8,diffusion_steps=5,inverse_hidden=32,batch_size=8,ema_start=4,ema_every=2"
 
 
 @pytest.fixture(scope="module")
