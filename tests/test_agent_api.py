@@ -53,6 +53,23 @@ def test_same_seed_same_weights_and_different_seed_differs(episodes):
     assert any(not torch.equal(a[k], c[k]) for k in a)
 
 
+def _parameters(agent):
+    return {f"{name}.{k}": v.detach().clone() for name, network in (("model", agent.model), ("ema", agent.ema))
+            for k, v in network.named_parameters()}
+
+
+def test_learn_moves_every_parameter_of_the_model_and_of_its_ema(episodes):
+    """The equality tests (same seed, resume) also hold for a learn that trains nothing; this one does not."""
+    agent = tiny_agent()
+    before = _parameters(agent)
+    agent.learn(episodes, total_steps=6, progress_bar=False)
+    after = _parameters(agent)
+    assert after.keys() == before.keys()
+    unchanged = [k for k in before if torch.equal(before[k], after[k])]
+    assert not unchanged, unchanged[:5]
+    assert all(torch.isfinite(v).all() for v in after.values())
+
+
 def test_a_loop_that_drops_the_state_is_warned_once_and_one_that_passes_it_or_starts_episodes_is_not(episodes):
     agent = tiny_agent().learn(episodes, total_steps=2, progress_bar=False)
     obs = gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=0)[0]
@@ -518,6 +535,7 @@ def test_kill_9_mid_training_then_resume_into_another_seed_continues_the_killed_
         job.stdout.close()
     assert printed == ["start 0", *(f"checkpoint {s}" for s in range(every, kill_at + 1, every))]
     assert json.loads((killed / AGENT_JSON).read_text())["num_timesteps"] == kill_at
+    at_kill = load_file(str(killed / WEIGHTS))
 
     out = subprocess.run(_job(killed, total, "--resume", "--seed", "1"), check=True, env=_job_env(),
                          capture_output=True, text=True, timeout=JOB_TIMEOUT).stdout.split("\n")
@@ -525,6 +543,11 @@ def test_kill_9_mid_training_then_resume_into_another_seed_continues_the_killed_
     resumed, uninterrupted = load_file(str(killed / WEIGHTS)), load_file(str(straight / WEIGHTS))
     assert resumed.keys() == uninterrupted.keys()
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in resumed)
+    # ... and that run trained on after the kill: equal weights alone would also come from steps that change nothing
+    parameters = _parameters(tiny_agent())
+    assert parameters.keys() <= resumed.keys()
+    unchanged = [k for k in parameters if torch.equal(resumed[k], at_kill[k])]
+    assert not unchanged, unchanged[:5]
 
 
 class _Killed(BaseException):

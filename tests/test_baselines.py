@@ -38,6 +38,24 @@ def test_offline_baseline_trains_evaluates_saves_and_loads(name, tiny_hopper, tm
     np.testing.assert_allclose(loaded.obs_std, data.observations.std(axis=0) + OBS_STD_EPS)
 
 
+def _parameters(model):
+    return {k: v.detach().clone() for k, v in model.policy.named_parameters()}
+
+
+@pytest.mark.parametrize("name", ["td3bc", "sac"])
+def test_learn_moves_every_network_of_the_policy(name, tiny_hopper):
+    """The equality tests (save/load, resume) also hold for a learn that trains nothing; this one does not."""
+    data, env_id, _ = tiny_hopper
+    env = gym.make(env_id)
+    model = METHODS[name].build(env.observation_space, env.action_space, env_id, 0, None)
+    before = _parameters(model)
+    model.learn(data, 4, progress_bar=False)  # TD3+BC's actor and targets move every policy_delay = 2 steps
+    after = _parameters(model)
+    assert after.keys() == before.keys()
+    unchanged = [k for k in before if torch.equal(before[k], after[k])]
+    assert not unchanged, unchanged[:5]
+
+
 def test_buffer_holds_every_transition_scaled_like_sb3(tiny_hopper):
     data, env_id, _ = tiny_hopper
     env = gym.make(env_id)
