@@ -388,6 +388,38 @@ def test_an_envs_plans_do_not_depend_on_the_rest_of_the_batch(trained, sampler):
         assert not np.allclose(batch.plans[0], batch.plans[1], atol=1e-2)  # each episode its own noise
 
 
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim", "warm"])
+def test_every_env_plans_alone_as_in_the_batch_and_a_reversed_batch_plans_reversed(trained, sampler):
+    """Each env's actions, history and plans over several steps, one env restarting mid-way, depend on its own
+    episode only: not on its position, nor on the other envs."""
+    dim, steps = trained.observation_space.shape[0], trained.config.sampling_steps_of(sampler)
+    n_steps, n_envs = 5, 4
+    observations = np.random.default_rng(2).normal(size=(n_steps, n_envs, dim))
+    starts = np.zeros((n_steps, n_envs), dtype=bool)
+    starts[0], starts[3, 1] = True, True  # env 1 starts a new episode at step 3: warm and full plans in one batch
+
+    def run(envs):
+        envs, state, out = list(envs), None, []
+        for t in range(n_steps):
+            actions, state = trained.predict(observations[t, envs], state=state, episode_start=starts[t, envs],
+                                             deterministic=False, sampler=sampler, sampling_steps=steps)
+            out.append((actions, state.history.copy(), state.plans.copy()))
+        return [np.stack(parts) for parts in zip(*out, strict=True)]  # actions, history, plans: (step, env, ...)
+
+    batch = run(range(n_envs))
+    for i in range(n_envs):
+        alone = run([i])
+        # a batch of another size runs other kernels: their last digits, amplified over the denoising steps, reach
+        # about 1e-4 in the plans (actions and history stay within 1e-5)
+        for k, (name, atol) in enumerate((("actions", 1e-5), ("history", 1e-5), ("plans", 1e-3))):
+            np.testing.assert_allclose(alone[k][:, 0], batch[k][:, i], rtol=0, atol=atol, err_msg=f"{name}, env {i}")
+    for name, a, b in zip(("actions", "history", "plans"), run(reversed(range(n_envs))), batch, strict=True):
+        np.testing.assert_allclose(a[:, ::-1], b, rtol=0, atol=1e-5, err_msg=f"{name}, reversed batch")
+    actions = batch[0]
+    for i in range(1, n_envs):  # distinct observations and noise streams: distinct actions
+        assert not np.allclose(actions[:, i], actions[:, 0], atol=1e-3)
+
+
 @pytest.mark.parametrize("sampler", ["ddpm"])
 def test_futuredd_scores_do_not_depend_on_the_number_of_envs(trained, sampler):
     """Up to float rounding: a batch of another size runs other convolution kernels (last digits differ).
