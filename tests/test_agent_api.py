@@ -97,6 +97,24 @@ def test_every_variant_trains_and_acts(variant, episodes):
     assert action.shape == env.action_space.shape and action in env.action_space
 
 
+def test_predict_clips_actions_planned_past_a_narrower_action_space_onto_its_bounds(episodes):
+    """The data's first two action dims lie far beyond the agent's (asymmetric) action space, so the planned actions
+    overshoot it: predict must return them on its bounds, in the space, and leave the third dim alone."""
+    env = gym.make("pomdp_envs/Hopper-D2-v0")
+    space = gym.spaces.Box(np.array([-0.3, -0.1, -1.0], np.float32), np.array([0.1, 0.3, 1.0], np.float32))
+    data = [dict(e, actions=np.concatenate([np.tile([1.0, -1.0], (len(e["actions"]), 1)), e["actions"][:, 2:]],
+                                           axis=1).astype(np.float32)) for e in episodes]
+    agent = FutureDD(env.observation_space, space, config="cpu", mask=tiny_agent().mask,
+                     **{**TINY, "learning_rate": 3e-2})
+    agent.learn(data, total_steps=10, progress_bar=False)
+    obs = np.stack([env.reset(seed=s)[0] for s in range(6)])
+    actions, _ = agent.predict(obs, episode_start=[True] * len(obs))
+    assert actions.dtype == space.dtype and all(action in space for action in actions)
+    np.testing.assert_allclose(actions[:, 0], space.high[0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(actions[:, 1], space.low[1], rtol=0, atol=1e-6)
+    assert (np.abs(actions[:, 2]) < 0.99).all()  # a dim of the data's own range is not pushed onto a bound
+
+
 def test_the_default_target_return_is_the_best_return_in_the_data(trained, episodes):
     from futuredd_agent.data import returns_to_go
 
