@@ -49,14 +49,6 @@ def test_returns_lengths_and_normalized_scores_match_a_hand_rollout():
     assert result.to_dict()["mean_normalized"] == pytest.approx(np.mean(100 * (returns - low) / (high - low)))
 
 
-def test_scores_do_not_depend_on_the_number_of_envs():
-    action = np.array([-0.5, 0.5, 0.2], dtype=np.float32)
-    one = evaluate(ConstantPolicy(action), ENV_ID, n_episodes=4, seed=7, n_envs=1)
-    four = evaluate(ConstantPolicy(action), ENV_ID, n_episodes=4, seed=7, n_envs=4)
-    assert one.returns == four.returns and one.lengths == four.lengths
-    assert (one.to_dict()["n_envs"], four.to_dict()["n_envs"]) == (1, 4)  # a batched model's rounding can differ
-
-
 def test_predict_gets_batched_envs_state_and_episode_starts():
     policy = ConstantPolicy(np.zeros(3))
     evaluate(policy, ENV_ID, n_episodes=3, seed=0, n_envs=3, max_episode_steps=4)
@@ -152,6 +144,22 @@ def test_envs_that_end_at_different_steps_are_reset_mid_evaluation_with_the_next
         if playing == [None, None]:
             break
     assert resets == 3 and not start.all()
+
+
+def test_scores_do_not_depend_on_the_number_of_envs():
+    """With a policy that acts on its observations, at every n_envs each episode is the one played by hand: a
+    harness that gave an env another env's observation, or a stale one, would pass with a policy that ignores them."""
+    env = gym.make(ENV_ID)
+    dims = env.observation_space.shape[0], env.action_space.shape[0]
+    hand = [_hand_rollout(LinearPolicy(*dims), 7 + i) for i in range(4)]
+    for n_envs in (1, 3, 4):
+        result = evaluate(LinearPolicy(*dims), ENV_ID, n_episodes=4, seed=7, n_envs=n_envs)
+        assert result.lengths == [n for _, _, n in hand], n_envs
+        np.testing.assert_allclose(result.returns, [r for _, r, _ in hand], err_msg=f"n_envs={n_envs}")
+        assert result.to_dict()["n_envs"] == n_envs  # a batched model's rounding can differ: recorded
+    # the policy's observations decide the episodes: a constant action plays other ones on the same seeds
+    constant = evaluate(ConstantPolicy(np.zeros(3)), ENV_ID, n_episodes=4, seed=7, n_envs=4)
+    assert constant.lengths != result.lengths
 
 
 def test_reference_scores_are_d4rls_published_constants():
