@@ -105,6 +105,6 @@ def test_the_script_lists_without_changing_on_a_dry_run_and_then_does_it(folders
     assert script.main(args) == 0
     assert json.loads(old_dd.result_path(grid).read_text())["scores"]["mean_normalized"] == 20.0
     assert (tmp_path / "retired" / "hopper-medium-D2" / "futuredd" / "seed0.json").exists()
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as stop:
         script.parse_args([str(grid)])  # nothing to do
-    assert "nothing to do" in capsys.readouterr().err
+    assert stop.value.code == 2 and "error: nothing to do" in capsys.readouterr().err

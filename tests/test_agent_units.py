@@ -500,7 +500,7 @@ def test_the_speed_benchmark_times_agents_with_its_config_overrides(tmp_path):
     assert not (tmp_path / "b.json").exists()
 
 
-def test_the_speed_benchmark_records_each_training_round_so_load_noise_is_visible(tmp_path):
+def test_the_speed_benchmark_records_each_training_round_so_load_noise_is_visible(tmp_path, capsys):
     """`--rounds`: the overall ratio is a time-weighted mean of the rounds' own, so it lies within their range."""
     agents, episodes = BENCH_AGENT._agents("cpu", None)
     result = BENCH_AGENT.bench_training(agents, episodes, steps_per_round=1, rounds=3)
@@ -508,8 +508,10 @@ def test_the_speed_benchmark_records_each_training_round_so_load_noise_is_visibl
     assert result["futuredd_over_dd"] == pytest.approx(result["futuredd_steps_per_s"] / result["dd_steps_per_s"])
     assert min(result["round_ratios"]) - 1e-9 <= result["futuredd_over_dd"] <= max(result["round_ratios"]) + 1e-9
     assert "rounds" in BENCH_AGENT._ratio_range({**result, "futuredd_over_dd": 1.0})
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as stop:
         BENCH_AGENT.main(["--presets", "cpu", "--rounds", "0", "--out", str(tmp_path / "b.json")])
+    assert stop.value.code == 2 and "error: --rounds and --steps-per-round must be >= 1, got 0 and 10" in (
+        capsys.readouterr().err)
     assert not (tmp_path / "b.json").exists()
 
 

@@ -95,9 +95,9 @@ def test_seeds_restrict_a_two_folder_comparison_and_bad_arguments_say_what_is_ex
     assert compare.comparisons(a, b, seeds=[1]) == []  # one seed is below --min-seeds
     with pytest.raises(ValueError, match="unknown methods"):
         compare.comparisons(a, methods=("dd", "nope"))
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as stop:
         compare.parse_args([str(a)])  # one folder needs --methods
-    assert "--methods to compare two methods" in capsys.readouterr().err
+    assert stop.value.code == 2 and "--methods to compare two methods" in capsys.readouterr().err
 
 
 def test_runs_of_different_steps_meet_only_when_asked(tmp_path):

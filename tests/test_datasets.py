@@ -391,8 +391,10 @@ def test_collect_script_builds_several_tasks_and_checks_every_id_first(tmp_path,
     main(["--tasks", "Hopper", *args])
     printed = capsys.readouterr().out
     assert dataset_id("Hopper", "medium", dataset_version("Hopper")) in printed and "MB" in printed
-    with pytest.raises(SystemExit):  # Hopper's ids exist: nothing is collected, Walker2d's included
+    with pytest.raises(SystemExit) as stop:  # Hopper's ids exist: nothing is collected, Walker2d's included
         main(["--tasks", "Walker2d", "Hopper", *args])
+    hopper = dataset_id("Hopper", "random", dataset_version("Hopper"))
+    assert stop.value.code == 2 and f"error: dataset {hopper!r} already exists" in capsys.readouterr().err
     assert not (tmp_path / "pomdp" / "walker2d").exists()
     main(["--tasks", "Walker2d", "Hopper", *args, "--force"])
     with minari_write.minari_root(tmp_path):

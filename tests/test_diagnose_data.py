@@ -50,6 +50,7 @@ def test_the_table_names_the_narrowest_of_the_kept_dims(diagnose_data):
     assert "(qpos[1])" not in row[3] and row[2] == f"{record['spread']['limits']['qpos[1]']:.2f}"
 
 
-def test_a_flip_angle_must_be_positive(diagnose_data):
-    with pytest.raises(SystemExit):
+def test_a_flip_angle_must_be_positive(diagnose_data, capsys):
+    with pytest.raises(SystemExit) as stop:
         diagnose_data.parse_args(["--flip-angle", "0"])
+    assert stop.value.code == 2 and "error: --flip-angle must be positive; got 0.0" in capsys.readouterr().err

@@ -103,11 +103,12 @@ def test_an_export_that_matches_no_run_is_an_error_and_rewrites_nothing(tmp_path
     (out / "README.md").write_text("the earlier notes\n")
     results = tmp_path / "results"
     results.mkdir()
-    for argv in (["--results", str(results)], ["--results", str(tmp_path / "nope")]):
-        with pytest.raises(SystemExit):
-            export_pretrained.main([*argv, "--agents", str(tmp_path / "agents"), "--out", str(out)])
+    for folder, message in ((results, "in these 0 results: nothing to export"),
+                            (tmp_path / "nope", f"error: --results {tmp_path / 'nope'} is not a folder")):
+        with pytest.raises(SystemExit) as stop:
+            export_pretrained.main(["--results", str(folder), "--agents", str(tmp_path / "agents"), "--out", str(out)])
+        assert stop.value.code == 2 and message in capsys.readouterr().err  # not a misread flag's error
         assert (out / "README.md").read_text() == "the earlier notes\n" and not (out / "index.json").exists()
-    assert "nothing to export" in capsys.readouterr().err
 
 
 ROOT = Path(__file__).resolve().parent.parent
