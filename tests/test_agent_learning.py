@@ -92,8 +92,10 @@ def test_futuredd_cpu_beats_random_after_a_short_run():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", [
-    pytest.param("futuredd", marks=pytest.mark.xfail(reason="below the bar when measured (2026-12-13, an earlier cpu "
-                                                            "preset): an XPASS here says it now learns")),
+    pytest.param("futuredd", marks=pytest.mark.xfail(
+        strict=True, raises=AssertionError,
+        reason="FutureDD-cpu's mean return on 10 masked-Hopper episodes after 4000 steps misses the bar (5x random's "
+               "and half the data's); an XPASS says it now learns: drop this mark")),
     "dd"])
 def test_cpu_preset_learns_on_masked_hopper(variant):
     """The cpu preset for 4000 steps on 50k steps of the medium checkpoint's rollouts.
