@@ -151,6 +151,53 @@ def test_cut_off_training_resumes_exactly(name, tiny_hopper, tmp_path):
         model(0).learn(data, 30, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", resume=True)
 
 
+class _Killed(BaseException):
+    """Stands for a kill -9 (BaseException: nothing on the way catches it)."""
+
+
+class _StartStep(BaseCallback):
+    def _on_training_start(self):
+        self.start = self.model.num_timesteps
+
+    def _on_step(self):
+        return True
+
+
+def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_checkpoint(tiny_hopper, tmp_path,
+                                                                                        monkeypatch):
+    """atomic_path swaps a directory by two renames; a kill between them leaves only `.ckpt.old`, which resume
+    must find (and end as a run that went through), rather than silently start again from step 0."""
+    import offline_data.safe_io as safe_io
+
+    data, env_id, _ = tiny_hopper
+    env = gym.make(env_id)
+
+    def model(seed):
+        return TD3BC(env.observation_space, env.action_space, batch_size=16, seed=seed)
+
+    straight = model(0).learn(data, 8, progress_bar=False)
+    replace, calls = os.replace, []
+
+    def killed_between_the_renames(src, dst):
+        calls.append(dst)
+        if len(calls) == 3:  # the first checkpoint moved in by one rename; the second swaps: old aside, new in
+            raise _Killed
+        return replace(src, dst)
+
+    monkeypatch.setattr(safe_io.os, "replace", killed_between_the_renames)
+    with pytest.raises(_Killed):
+        model(0).learn(data, 8, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", checkpoint_every=3)
+    monkeypatch.undo()
+    assert not (tmp_path / "ckpt").exists() and (tmp_path / ".ckpt.old" / "trainer.json").is_file()
+
+    start = _StartStep()
+    resumed = model(1).learn(data, 8, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", resume=True,
+                             checkpoint_every=3, callback=start)
+    assert start.start == 3 and resumed.num_timesteps == 8
+    for (key, a), b in zip(straight.policy.state_dict().items(), resumed.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b), key
+
+
 def test_a_training_state_of_another_dataset_or_a_corrupt_one_is_refused(tiny_hopper, tmp_path):
     data, env_id, _ = tiny_hopper
     env = gym.make(env_id)
