@@ -394,7 +394,7 @@ def test_an_envs_plans_do_not_depend_on_the_rest_of_the_batch(trained, sampler):
 def test_every_env_plans_alone_as_in_the_batch_and_a_reversed_batch_plans_reversed(trained, sampler):
     """Each env's actions, history and plans over several steps, one env restarting mid-way, depend on its own
     episode only: not on its position, nor on the other envs."""
-    dim, steps = trained.observation_space.shape[0], trained.config.sampling_steps_of(sampler)
+    dim, steps = trained.observation_space.shape[0], trained.make_sampler(sampler, None).steps
     n_steps, n_envs = 5, 4
     observations = np.random.default_rng(2).normal(size=(n_steps, n_envs, dim))
     starts = np.zeros((n_steps, n_envs), dtype=bool)

@@ -169,7 +169,7 @@ def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_che
                                                                                         monkeypatch):
     """atomic_path swaps a directory by two renames; a kill between them leaves only `.ckpt.old`, which resume
     must find (and end as a run that went through), rather than silently start again from step 0."""
-    import offline_data.safe_io as safe_io
+    import rl_common.io as rl_io
 
     data, env_id, _ = tiny_hopper
     env = gym.make(env_id)
@@ -186,7 +186,7 @@ def test_a_checkpoint_swap_cut_between_its_renames_resumes_from_the_previous_che
             raise _Killed
         return replace(src, dst)
 
-    monkeypatch.setattr(safe_io.os, "replace", killed_between_the_renames)
+    monkeypatch.setattr(rl_io.os, "replace", killed_between_the_renames)
     with pytest.raises(_Killed):
         model(0).learn(data, 8, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", checkpoint_every=3)
     monkeypatch.undo()

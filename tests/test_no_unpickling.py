@@ -1,6 +1,8 @@
 """Loading never unpickles: every load, resume and training-state read of the agent and of a baseline runs with
-pickle and torch.load disabled, and what is saved is safetensors and JSON alone."""
+pickle and torch.load disabled, and what is saved is safetensors and JSON alone (a training checkpoint: the shared
+loop's trainer.json and trainer.safetensors, nothing else)."""
 
+import os
 import pickle
 from contextlib import contextmanager
 from pathlib import Path
@@ -9,12 +11,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from agent_job import TINY, tiny_agent, tiny_episodes
+from agent_job import CHECKPOINT_EVERY, tiny_agent, tiny_episodes
 from stable_baselines3.common.callbacks import BaseCallback
 
 from baselines import TD3BC
 from benchmarking.saved import load_model
 from futuredd_agent import DecisionDiffuser, FutureDD
+from rl_common.models import TRAINER_JSON, TRAINER_WEIGHTS
 
 
 class _Unpickled(BaseException):
@@ -59,16 +62,19 @@ def _suffixes(folder: Path) -> set[str]:
 
 
 SAFE = {".json", ".safetensors"}
+#: What a training checkpoint folder holds (the shared loop's, for the agent and the baselines alike).
+CHECKPOINT_FILES = sorted([TRAINER_JSON, TRAINER_WEIGHTS])
 
 
 def test_the_agent_loads_and_resumes_without_unpickling_and_saves_only_safetensors_and_json(tmp_path):
-    episodes, every = tiny_episodes(), TINY["checkpoint_every"]
+    episodes, every = tiny_episodes(), CHECKPOINT_EVERY
     agent = tiny_agent().learn(episodes, total_steps=every, progress_bar=False, checkpoint_dir=tmp_path / "ckpt")
     agent.save(tmp_path / "agent")
     agent.save(tmp_path / "shipped", inference_only=True)
     tiny_agent(variant="dd").learn(episodes, total_steps=2, progress_bar=False).save(tmp_path / "dd")
-    for folder in ("ckpt", "agent", "shipped", "dd"):
+    for folder in ("agent", "shipped", "dd"):
         assert _suffixes(tmp_path / folder) == SAFE, folder
+    assert sorted(os.listdir(tmp_path / "ckpt")) == CHECKPOINT_FILES
     obs = np.linspace(-0.3, 0.3, agent.observation_space.shape[0])
     expected = agent.predict(obs, episode_start=[True])[0]
 
@@ -81,7 +87,7 @@ def test_the_agent_loads_and_resumes_without_unpickling_and_saves_only_safetenso
     assert start.start == every and resumed.num_timesteps == every + 2  # it did read the training state
     for other in (loaded, shipped):
         np.testing.assert_array_equal(other.predict(obs, episode_start=[True])[0], expected)
-    assert _suffixes(tmp_path / "ckpt") == SAFE  # the resumed run's checkpoint too
+    assert sorted(os.listdir(tmp_path / "ckpt")) == CHECKPOINT_FILES  # the resumed run's checkpoint too
 
 
 def test_td3bc_loads_and_resumes_without_unpickling_and_saves_only_safetensors_and_json(tiny_hopper, tmp_path):
@@ -93,8 +99,8 @@ def test_td3bc_loads_and_resumes_without_unpickling_and_saves_only_safetensors_a
 
     first = model(0).learn(data, 4, progress_bar=False, checkpoint_dir=tmp_path / "ckpt", checkpoint_every=2)
     first.save(tmp_path / "td3bc")
-    for folder in ("ckpt", "td3bc"):
-        assert _suffixes(tmp_path / folder) == SAFE, folder
+    assert _suffixes(tmp_path / "td3bc") == SAFE
+    assert sorted(os.listdir(tmp_path / "ckpt")) == CHECKPOINT_FILES
     obs = data.observations[:5]
 
     with _unpickling_refused():
@@ -105,4 +111,4 @@ def test_td3bc_loads_and_resumes_without_unpickling_and_saves_only_safetensors_a
     assert start.start == 4 and resumed.num_timesteps == 6  # it did read the training state
     for other in (loaded, via_saved):
         np.testing.assert_array_equal(other.predict(obs)[0], first.predict(obs)[0])
-    assert _suffixes(tmp_path / "ckpt") == SAFE
+    assert sorted(os.listdir(tmp_path / "ckpt")) == CHECKPOINT_FILES  # the resumed run's checkpoint too
