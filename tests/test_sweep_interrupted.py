@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from agent_job import TINY
+from agent_job import CHECKPOINT_EVERY, TINY
 from scripts_module import load_script
 
 from benchmarking import sweep
@@ -24,10 +24,13 @@ from benchmarking.runs import REPO_ROOT, run_one
 pytestmark = pytest.mark.filterwarnings("ignore:Tight layout not applied")
 
 
-STEPS = 60  # the dd run checkpoints every TINY["checkpoint_every"] steps: a kill after its first lands mid-training
+#: The killed sweep's dd run checkpoints every CHECKPOINT_EVERY steps (tests/benchmark_job.py): a kill after its
+#: first checkpoint lands mid-training.
+STEPS = 6 * CHECKPOINT_EVERY
 #: What differs between two runs of the same spec: when, where and how long they ran.
 CIRCUMSTANCES = ("wall_time_s", "git_commit", "machine", "finished_at")
-KILL_TIMEOUT = 300  # seconds: a tiny sweep takes about 15; a hung one fails the test instead of hanging it
+KILL_TIMEOUT = 300  # seconds: a tiny sweep takes well under a minute; a hung one fails the test, not hangs it
+HERE = Path(__file__).resolve().parent
 
 
 def _config() -> str:
@@ -85,10 +88,13 @@ def _as_cut_between_the_renames(checkpoint: Path) -> None:
 
 @pytest.fixture(scope="module")
 def uninterrupted(tiny_hopper, tmp_path_factory):
+    """Each run's record when nothing cuts it off: run by run_one, which is what a sweep's worker runs for it (a
+    sweep of its own would add only the start of its processes)."""
     _, _, root = tiny_hopper
     out = tmp_path_factory.mktemp("uninterrupted")
-    script, specs = _specs(_argv(out, root))
-    assert script.main(_argv(out, root)) == 0
+    _, specs = _specs(_argv(out, root))
+    for spec in specs:
+        run_one(spec, out, root)
     return _records(specs, out)
 
 
@@ -101,7 +107,7 @@ def test_a_sweep_killed_mid_training_and_rerun_resumes_and_scores_as_one_that_ra
     checkpoint = dd.checkpoint_path(out)
     log = tmp_path / "sweep.log"
     with open(log, "w") as sink:  # a session of its own: the kill takes the sweep, its manager and its worker
-        job = subprocess.Popen([sys.executable, str(REPO_ROOT / "scripts" / "benchmark.py"), *argv], cwd=REPO_ROOT,
+        job = subprocess.Popen([sys.executable, str(HERE / "benchmark_job.py"), *argv], cwd=REPO_ROOT,
                                env={**os.environ, "PYTHONPATH": str(REPO_ROOT)}, stdout=sink, stderr=sink,
                                start_new_session=True)
         try:  # killed once dd's first checkpoint is written
@@ -113,8 +119,8 @@ def test_a_sweep_killed_mid_training_and_rerun_resumes_and_scores_as_one_that_ra
                 os.killpg(job.pid, signal.SIGKILL)
             job.wait(timeout=60)
     assert job.returncode == -signal.SIGKILL, log.read_text()
-    saved = checkpoint if (checkpoint / "agent.json").is_file() else _previous(checkpoint)  # a kill mid-swap
-    at_kill = json.loads((saved / "agent.json").read_text())["num_timesteps"]
+    saved = checkpoint if (checkpoint / "trainer.json").is_file() else _previous(checkpoint)  # a kill mid-swap
+    at_kill = json.loads((saved / "trainer.json").read_text())["num_timesteps"]
     assert 0 < at_kill < STEPS  # killed mid-training
     assert td3bc.result_path(out).is_file() and not dd.result_path(out).exists()
 
@@ -136,9 +142,8 @@ def test_a_rerun_resumes_checkpoints_that_a_kill_between_the_renames_left_aside(
     data, _, root = tiny_hopper
     out = tmp_path / "cut"
     _, (td3bc, dd) = _specs(_argv(out, root))
-    every = TINY["checkpoint_every"]
     # td3bc trained all its steps, then was cut off before its evaluation; dd was cut off mid-training
-    for spec, steps in ((td3bc, STEPS), (dd, 2 * every)):
+    for spec, steps in ((td3bc, STEPS), (dd, STEPS // 2)):
         train_method(spec.method, spec.env_id, data, steps, spec.seed, spec.preset,
                      checkpoint_dir=spec.checkpoint_path(out), overrides=spec.overrides())
         _as_cut_between_the_renames(spec.checkpoint_path(out))
