@@ -19,6 +19,7 @@ nav:
       - Figure 2 under D2: results.md
       - Figure 2 in full: figure2.md
   - Studies: studies.md
+  - Architecture: architecture.md
   - API reference: api.md
 # The plots of results/figure2 reach the site through the docs/figure2-plots link; nothing else under it does.
 exclude_docs: |
@@ -47,6 +48,8 @@ plugins:
             show_root_full_path: true
             show_if_no_docstring: true
             members_order: source
+            inherited_members: true
+            preload_modules: [rl_common]
             merge_init_into_class: true
             separate_signature: true
             show_signature_annotations: true
