@@ -56,6 +56,23 @@ def test_same_seed_same_weights_and_different_seed_differs(episodes):
     assert any(not torch.equal(a[k], c[k]) for k in a)
 
 
+def _parameters(agent):
+    return {f"{name}.{k}": v.detach().clone() for name, network in (("model", agent.model), ("ema", agent.ema))
+            for k, v in network.named_parameters()}
+
+
+def test_learn_moves_every_parameter_of_the_model_and_of_its_ema(episodes):
+    """The equality tests (same seed, resume) also hold for a learn that trains nothing; this one does not."""
+    agent = tiny_agent()
+    before = _parameters(agent)
+    agent.learn(episodes, total_steps=6, progress_bar=False)
+    after = _parameters(agent)
+    assert after.keys() == before.keys()
+    unchanged = [k for k in before if torch.equal(before[k], after[k])]
+    assert not unchanged, unchanged[:5]
+    assert all(torch.isfinite(v).all() for v in after.values())
+
+
 def test_a_loop_that_drops_the_state_is_warned_once_and_one_that_passes_it_or_starts_episodes_is_not(episodes):
     agent = tiny_agent().learn(episodes, total_steps=2, progress_bar=False)
     obs = gym.make("pomdp_envs/Hopper-D2-v0").reset(seed=0)[0]
@@ -81,6 +98,24 @@ def test_every_variant_trains_and_acts(variant, episodes):
     env = gym.make("pomdp_envs/Hopper-D2-v0")
     action, _ = agent.predict(env.reset(seed=0)[0])
     assert action.shape == env.action_space.shape and action in env.action_space
+
+
+def test_predict_clips_actions_planned_past_a_narrower_action_space_onto_its_bounds(episodes):
+    """The data's first two action dims lie far beyond the agent's (asymmetric) action space, so the planned actions
+    overshoot it: predict must return them on its bounds, in the space, and leave the third dim alone."""
+    env = gym.make("pomdp_envs/Hopper-D2-v0")
+    space = gym.spaces.Box(np.array([-0.3, -0.1, -1.0], np.float32), np.array([0.1, 0.3, 1.0], np.float32))
+    data = [dict(e, actions=np.concatenate([np.tile([1.0, -1.0], (len(e["actions"]), 1)), e["actions"][:, 2:]],
+                                           axis=1).astype(np.float32)) for e in episodes]
+    agent = FutureDD(env.observation_space, space, config="cpu", mask=tiny_agent().mask,
+                     **{**TINY, "learning_rate": 3e-2})
+    agent.learn(data, total_steps=10, progress_bar=False)
+    obs = np.stack([env.reset(seed=s)[0] for s in range(6)])
+    actions, _ = agent.predict(obs, episode_start=[True] * len(obs))
+    assert actions.dtype == space.dtype and all(action in space for action in actions)
+    np.testing.assert_allclose(actions[:, 0], space.high[0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(actions[:, 1], space.low[1], rtol=0, atol=1e-6)
+    assert (np.abs(actions[:, 2]) < 0.99).all()  # a dim of the data's own range is not pushed onto a bound
 
 
 def test_the_default_target_return_is_the_best_return_in_the_data(trained, episodes):
@@ -522,6 +557,7 @@ def test_kill_9_mid_training_then_resume_into_another_seed_continues_the_killed_
         job.stdout.close()
     assert printed == ["start 0", *(f"checkpoint {s}" for s in range(every, kill_at + 1, every))]
     assert json.loads((killed / TRAINER_JSON).read_text())["num_timesteps"] == kill_at
+    at_kill = load_file(str(killed / TRAINER_WEIGHTS))
 
     out = subprocess.run(_job(killed, total, "--resume", "--seed", "1"), check=True, env=_job_env(),
                          capture_output=True, text=True, timeout=JOB_TIMEOUT).stdout.split("\n")
@@ -529,6 +565,11 @@ def test_kill_9_mid_training_then_resume_into_another_seed_continues_the_killed_
     resumed, uninterrupted = load_file(str(killed / TRAINER_WEIGHTS)), load_file(str(straight / TRAINER_WEIGHTS))
     assert resumed.keys() == uninterrupted.keys()
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in resumed)
+    # ... and that run trained on after the kill: equal weights alone would also come from steps that change nothing
+    parameters = _parameters(tiny_agent())
+    assert parameters.keys() <= resumed.keys()
+    unchanged = [k for k in parameters if torch.equal(resumed[k], at_kill[k])]
+    assert not unchanged, unchanged[:5]
 
 
 class _Killed(BaseException):
