@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from futuredd_agent import FutureDD
+from futuredd_agent.config import FUTURE_OFFSET
 from futuredd_agent.data import WindowSampler
 from futuredd_agent.experimental.diagnostics import (
     known_when_planning,
@@ -112,7 +113,7 @@ def test_the_past_encoder_z_reads_only_what_planning_knows(hopper_random_episode
     cfg, model = agent.config, agent.ema
     batch = WindowSampler(agent.masked_episodes(hopper_random_episodes), cfg, agent.obs_normalizer,
                           agent.action_normalizer).sample(16, np.random.default_rng(0))
-    c, u = cfg.history, cfg.future_offset
+    c, u = cfg.history, FUTURE_OFFSET
     rows = torch.arange(batch["stream_obs"].shape[1]) + u  # the window row of each stream step
     moved = {**batch, "stream_obs": batch["stream_obs"] + 3.0 * (rows >= c)[None, :, None],
              "stream_actions": batch["stream_actions"] + 3.0 * (rows >= c - 1)[None, :, None]}

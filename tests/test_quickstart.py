@@ -38,7 +38,9 @@ def test_quickstart_smoke_runs_end_to_end(smoke_run):
     cwd, out = smoke_run
     qs = cwd / "runs" / "quickstart"
     row = RunSpec("dd", "Hopper", "medium-expert", "D2", 0, 1, dataset_version=dataset_version("Hopper")).row
-    assert "| dataset | FutureDD | DD |" in out and f"| {row} |" in out
+    planning = load_script("scripts/quickstart.py").PLANNING
+    assert f"| dataset | FutureDD [{planning}] | DD [{planning}] |" in out and f"| {row} |" in out
+    assert "warm-start sampler" in out  # it says which sampler it plans with, and why
     assert "(n=1)" in out and "± 0.0" not in out  # one seed: no std to show
     assert "short demo run" in out and "phases: collect" in out
     assert "agents: runs/quickstart/agents/futuredd, runs/quickstart/agents/dd" in out

@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # studies/, as its
 
 from diagnostics_table import group_reports, main, markdown_table, summarize  # noqa: E402
 
-from futuredd_agent.config import make_config  # noqa: E402
+from futuredd_agent.experimental import make_study_config as make_config  # noqa: E402
 
 
 def _report(path, next_obs, action, *, variant="futuredd", oracle=None, kl=None, drop_field=None, **overrides):

@@ -12,7 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # studies/, as its
 from refit import refit_run, refit_spec  # noqa: E402
 
 from benchmarking.runs import RunSpec, finished, run_one  # noqa: E402
-from futuredd_agent import FutureDD  # noqa: E402
+from futuredd_agent.experimental import StudyFutureDD  # noqa: E402
 
 SOURCE = RunSpec("futuredd", "Hopper", "medium", "D2", 0, steps=3, eval_episodes=1, max_episode_steps=5,
                  config="free_bits=0.5")
@@ -40,7 +40,7 @@ def test_a_refit_run_keeps_the_sources_networks_and_meets_its_episodes(source, t
     assert out["train_losses"] == record["train_losses"] and "kl_prior" in record["train_losses"]
     assert out["refit_losses"]["steps"] == 20 and out["refit_losses"]["kl_prior"] >= 0
     assert out["wall_time_s"]["train"] == pytest.approx(record["wall_time_s"]["train"] + out["wall_time_s"]["refit"])
-    refit, original = FutureDD.load(tmp_path / "agents" / spec.run_id), FutureDD.load(record["model_dir"])
+    refit, original = StudyFutureDD.load(tmp_path / "agents" / spec.run_id), StudyFutureDD.load(record["model_dir"])
     for name, value in original.ema.state_dict().items():
         if not name.startswith("prior."):
             assert torch.equal(value, refit.ema.state_dict()[name]), name
