@@ -8,9 +8,10 @@ of their own (``StudyConfig``), never as fields here.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import asdict, dataclass, fields
 from typing import Any
+
+from rl_common.fields import field_type_problems
 
 SAMPLERS = ("ddpm", "ddim", "warm")
 START_PADDINGS = ("none", "first")
@@ -76,7 +77,9 @@ class FutureDDConfig:
     ema_start: int = 200
 
     def __post_init__(self):
-        self._check_types()
+        wrong = field_type_problems(self)
+        if wrong:
+            raise ValueError("invalid FutureDD config: " + "; ".join(wrong))
         problems = self.problems()
         if problems:
             raise ValueError("invalid FutureDD config: " + "; ".join(problems))
@@ -134,26 +137,6 @@ class FutureDDConfig:
             bad.append("0 <= ema_decay <= 1, 0 < discount <= 1 and 0 <= encoder_dropout < 1")
         return ["need " + ", ".join(bad)] if bad else []
 
-    def _check_types(self) -> None:
-        """Each field of its annotated kind (an int is no bool; ``unet_mults`` a tuple of positive ints, a list
-        taken as one), before any check compares them: "beta=abc" would fail deep in training otherwise."""
-        wrong = []
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.type == "tuple[int, ...]":
-                if isinstance(value, list):
-                    value = tuple(value)
-                    object.__setattr__(self, f.name, value)
-                if not (isinstance(value, tuple) and value and all(_is_kind(v, "int") and v >= 1 for v in value)):
-                    wrong.append(f"{f.name} must be a non-empty tuple of positive ints, not {value!r}")
-                continue
-            kind, optional = f.type.removesuffix(" | None"), f.type.endswith(" | None")
-            if not (optional and value is None) and not _is_kind(value, kind):
-                wrong.append(f"{f.name} must be {'an' if kind == 'int' else 'a'} {kind}"
-                             f"{' or None' if optional else ''}, not {value!r}")
-        if wrong:
-            raise ValueError("invalid FutureDD config: " + "; ".join(wrong))
-
     @property
     def uses_latent(self) -> bool:
         return self.latent_dim > 0
@@ -173,19 +156,6 @@ class FutureDDConfig:
         if "unet_mults" in data:
             data["unet_mults"] = tuple(data["unet_mults"])
         return cls(**data)
-
-
-def _is_kind(value: Any, kind: str) -> bool:
-    """Whether ``value`` is of an annotation's kind: "int" (not a bool), "float" (an int too), "bool" or "str"."""
-    if kind == "bool":
-        return isinstance(value, bool)
-    if isinstance(value, bool):
-        return False
-    if kind == "int":
-        return isinstance(value, numbers.Integral)
-    if kind == "float":
-        return isinstance(value, numbers.Real)
-    return isinstance(value, str) if kind == "str" else True
 
 
 #: Constants of the model that no preset changes (once config fields).

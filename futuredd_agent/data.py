@@ -1,13 +1,6 @@
-"""Training windows, from episodes and normalizers (``offline_data.episodes``, ``offline_data.normalizers``).
-
-A window is H consecutive rows of one episode starting at t0; its first
-``history`` rows are in-painted and row history-1 is the current step. Rows
-past the episode's last observation, and future tokens past it, are padding:
-zeros, masked out of every loss, never another episode's data. With
-``start_padding="first"`` a window may start up to history-1 steps before the
-episode, and its rows before the episode repeat the episode's first row
-(``row_padding``), as planning repeats it at an episode's first steps.
-"""
+"""Training windows: H consecutive rows of one episode, the first ``history`` in-painted (row history-1 is the
+current step). Rows past the episode's end are zero padding, masked out of every loss; with
+``start_padding="first"`` rows before the episode repeat its first row (``row_padding``), as planning does."""
 
 from __future__ import annotations
 

@@ -1,9 +1,6 @@
-"""Samplers as objects: how a plan x_0 is drawn from the diffusion model.
-
-Each takes the denoiser, the in-painting and clipping functions and the noise source, so that the sampler is
-chosen per ``predict`` call without a flag in the model. ``WarmStart`` starts from the previous plan, shifted by
-one row, and plans an episode's first step with ``first``.
-"""
+"""Samplers as objects, chosen per ``predict`` call without a flag in the model: how a plan x_0 is drawn from the
+diffusion model. ``WarmStart`` starts from the previous plan shifted by one row, and plans an episode's first
+step with ``first``."""
 
 from __future__ import annotations
 
