@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from futuredd_agent.data import CDFNormalizer, Normalizer, WindowSampler, episodes_from
+from futuredd_agent.data import CDFNormalizer, LimitsNormalizer, episodes_from
 from futuredd_agent.experimental import two_stage as ts
 from offline_data.loading import load_masked
 
@@ -46,7 +46,7 @@ def load(dataset_id: str, mask: str):
     raw = minari.load_dataset(dataset_id)
     masked = load_masked(raw, mask)
     space = raw.action_space
-    action_normalizer = Normalizer(space.low.astype(np.float32), space.high.astype(np.float32))
+    action_normalizer = LimitsNormalizer(space.low.astype(np.float32), space.high.astype(np.float32))
     return episodes_from(masked), masked.fingerprint(), action_normalizer
 
 
@@ -136,9 +136,8 @@ def main(argv=None) -> int:
     episodes, fingerprint, action_normalizer = load(args.dataset, args.mask)
     train, test = ts.split_episodes(episodes, args.held_out, args.split_seed)
     obs_normalizer = CDFNormalizer.fit(np.concatenate(train.observations))
-    window_config = config.window_config()
-    train_sampler = WindowSampler(train, window_config, obs_normalizer, action_normalizer)
-    test_sampler = WindowSampler(test, window_config, obs_normalizer, action_normalizer)
+    train_sampler = config.window_sampler(train, obs_normalizer, action_normalizer)
+    test_sampler = config.window_sampler(test, obs_normalizer, action_normalizer)
     # one held-out set for every training seed
     batches = ts.fixed_batches(test_sampler, args.eval_windows, args.split_seed + 1)
     common.update(fingerprint=fingerprint, train_episodes=len(train.actions), test_episodes=len(test.actions),

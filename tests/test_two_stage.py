@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from futuredd_agent.data import Episodes, Normalizer, WindowSampler
+from futuredd_agent.data import Episodes, LimitsNormalizer
 from futuredd_agent.experimental import two_stage as ts
 
-IDENTITY = Normalizer(-np.ones(1, np.float32), np.ones(1, np.float32))
+IDENTITY = LimitsNormalizer(-np.ones(1, np.float32), np.ones(1, np.float32))
 
 
 def _identity(dim):
-    return Normalizer(-np.ones(dim, np.float32), np.ones(dim, np.float32))
+    return LimitsNormalizer(-np.ones(dim, np.float32), np.ones(dim, np.float32))
 
 
 def _clock_episodes(lengths, obs_dim=2, action_dim=1):
@@ -61,7 +61,7 @@ def test_split_is_by_whole_episodes_and_seeded():
 
 def test_rows_line_up_with_their_history_and_future():
     cfg = ts.TwoStageConfig(future_length=3, horizon=8)
-    sampler = WindowSampler(_clock_episodes([7, 12]), cfg.window_config(), _identity(2), IDENTITY)
+    sampler = cfg.window_sampler(_clock_episodes([7, 12]), _identity(2), IDENTITY)
     batch = sampler.sample(64, np.random.default_rng(0))
     rows = ts.window_rows(batch, cfg.prior_history, cfg.future_length)
     real = rows["real"]
@@ -130,9 +130,8 @@ def trained():
     """A stage-1 VAE and a regression trained briefly on switching episodes, and held-out windows."""
     torch.manual_seed(0)
     train, test = ts.split_episodes(_switching_episodes(30, 40, seed=0), 0.2, seed=0)
-    window = SMALL.window_config()
-    train_sampler = WindowSampler(train, window, _identity(2), _identity(2))
-    batches = ts.fixed_batches(WindowSampler(test, window, _identity(2), _identity(2)), 64, seed=1)
+    train_sampler = SMALL.window_sampler(train, _identity(2), _identity(2))
+    batches = ts.fixed_batches(SMALL.window_sampler(test, _identity(2), _identity(2)), 64, seed=1)
     vae = ts.FutureVAE(2, 2, SMALL)
     curve = ts.train_vae(vae, train_sampler, STEPS, seed=0, log_every=50)
     regression = ts.HistoryRegression(8, 2, SMALL.future_length, SMALL.hidden)
@@ -164,7 +163,7 @@ def test_stage2_diagnostics_order_their_choices(trained):
 
 def test_a_kl_target_raises_the_weight_only_while_the_kl_exceeds_it():
     episodes = _switching_episodes(6, 30, seed=1)
-    sampler = WindowSampler(episodes, SMALL.window_config(), _identity(2), _identity(2))
+    sampler = SMALL.window_sampler(episodes, _identity(2), _identity(2))
     for target, rises in ((0.0, True), (1e6, False)):
         torch.manual_seed(0)
         vae = ts.FutureVAE(2, 2, replace(SMALL, beta=1.0, kl_target=target, kl_target_rate=0.1))

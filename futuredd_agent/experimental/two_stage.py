@@ -59,9 +59,14 @@ class TwoStageConfig:
 
     def window_config(self) -> FutureDDConfig:
         """The core config whose windows carry this stage's rows: the ``cpu`` preset's padding and normalization."""
-        return make_config("cpu", latent_dim=self.latent_dim, future_length=self.future_length, future_offset=1,
-                           prior_history=self.prior_history, horizon=self.horizon,
+        return make_config("cpu", latent_dim=self.latent_dim, future_length=self.future_length, horizon=self.horizon,
                            history=max(4, self.prior_history + 1), batch_size=self.batch_size)
+
+    def window_sampler(self, episodes: Episodes, obs_normalizer, action_normalizer) -> WindowSampler:
+        """The core's windows of ``episodes`` under ``window_config``, each carrying the ``prior_history``
+        observations before it, which the first rows' histories read."""
+        return WindowSampler(episodes, self.window_config(), obs_normalizer, action_normalizer,
+                             past=self.prior_history)
 
     def to_dict(self) -> dict:
         return asdict(self)
