@@ -24,11 +24,16 @@ class Method:
     build: Callable[..., Any]  # (observation_space, action_space, env_id, seed, mask) -> model with learn/predict
 
 
-def futuredd_class(overrides: dict[str, Any]):
-    """``FutureDD``, or ``StudyFutureDD`` where the overrides name a study mechanism's field."""
+def futuredd_class(overrides: dict[str, Any], method: str = "futuredd"):
+    """``TwoStageFutureDD`` for ``futuredd_2stage``; else ``FutureDD``, or ``StudyFutureDD`` where the overrides
+    name a study mechanism's field."""
     from futuredd_agent import FutureDD
     from futuredd_agent.config import STUDY_DEFAULTS
 
+    if method == "futuredd_2stage":
+        from futuredd_agent.experimental import TwoStageFutureDD
+
+        return TwoStageFutureDD
     if any(name in STUDY_DEFAULTS for name in overrides):
         from futuredd_agent.experimental import StudyFutureDD
 
@@ -36,10 +41,16 @@ def futuredd_class(overrides: dict[str, Any]):
     return FutureDD
 
 
-def _futuredd(variant: str):
+def futuredd_variant(method: str) -> str:
+    """The ``futuredd_agent.config.VARIANTS`` entry a diffusion method's config is built with: its own name, but
+    FutureDD's for the two-stage planner, whose differences are its class's."""
+    return "futuredd" if method == "futuredd_2stage" else method
+
+
+def _futuredd(method: str):
     def build(observation_space, action_space, env_id, seed, mask, preset="cpu", **overrides):
-        return futuredd_class(overrides)(observation_space, action_space, config=preset, variant=variant, seed=seed,
-                                         mask=mask, **overrides)
+        return futuredd_class(overrides, method)(observation_space, action_space, config=preset,
+                                                 variant=futuredd_variant(method), seed=seed, mask=mask, **overrides)
 
     return build
 
@@ -72,6 +83,8 @@ METHODS: dict[str, Method] = {
     "futuredd": Method("FutureDD", True, _futuredd("futuredd")),
     "dd": Method("DD", True, _futuredd("dd")),
     "futuredd_wor": Method("FutureDD w/oR", True, _futuredd("futuredd_wor")),
+    # Beyond the paper: a frozen future VAE and a mixture prior, z chosen among its draws by a return head.
+    "futuredd_2stage": Method("FutureDD two-stage", True, _futuredd("futuredd_2stage")),
     "td3bc": Method("TD3+BC", True, _td3bc()),
     "td3": Method("TD3 (offline)", True, _td3bc(alpha=None)),
     "sac": Method("SAC (offline)", True, _offline_sac),
@@ -82,8 +95,9 @@ METHODS: dict[str, Method] = {
     "sac_online": Method("SAC (online)", False, _online_sac(1)),
     "sac_online_stack4": Method("SAC (online, 4 frames)", False, _online_sac(4)),
 }
-#: The methods the paper's Figure 2 compares.
-DIFFUSION_METHODS = ("futuredd", "dd", "futuredd_wor")
+#: The diffusion planners: the paper's Figure 2 compares the first three. Their runs take FutureDD config
+#: overrides and are checked against their preset.
+DIFFUSION_METHODS = ("futuredd", "dd", "futuredd_wor", "futuredd_2stage")
 
 
 def check_method(name: str) -> Method:

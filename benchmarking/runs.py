@@ -25,7 +25,7 @@ from typing import Any
 
 from filelock import FileLock
 
-from benchmarking.methods import DIFFUSION_METHODS, check_method, futuredd_class
+from benchmarking.methods import DIFFUSION_METHODS, check_method, futuredd_class, futuredd_variant
 from futuredd_agent.config import FutureDDConfig, make_config
 from pomdp_envs.cli import parse_overrides
 from pomdp_envs.masks import PRESETS
@@ -123,10 +123,11 @@ class RunSpec:
         return f"{self.task.lower()}-{self.kind}" + (f"-v{self.dataset_version}" if self.dataset_version else "")
 
     def diffusion_config(self) -> FutureDDConfig:
-        """A diffusion run's config: its preset, variant and overrides (a study mechanism's in ``StudyConfig``)."""
+        """A diffusion run's config: its preset, variant and overrides, in its agent's config class (a study
+        mechanism's in ``StudyConfig``)."""
         overrides = self.overrides()
-        return make_config(self.preset, self.method, config_class=futuredd_class(overrides).config_class,
-                           **overrides)
+        return make_config(self.preset, futuredd_variant(self.method),
+                           config_class=futuredd_class(overrides, self.method).config_class, **overrides)
 
     def overrides(self) -> dict[str, Any]:
         """``config`` as keyword arguments of FutureDD."""
@@ -259,6 +260,7 @@ def run_record(spec: RunSpec, model, data, result, wall_time_s: dict[str, Any], 
         "scores": result.to_dict(),
         **({"train_losses": model.recent_losses} if getattr(model, "recent_losses", None) else {}),
         **({"refit_losses": model.refit_losses} if getattr(model, "refit_losses", None) else {}),
+        **({"stage_losses": model.stage_losses} if getattr(model, "stage_losses", None) else {}),
         "wall_time_s": wall_time_s,
         "git_commit": commit or git_commit(),
         **({"model_dir": str(model_dir)} if model_dir is not None else {}),

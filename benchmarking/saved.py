@@ -44,11 +44,15 @@ def load_model(path: str | Path, env=None, device: str = "cpu"):
 
 
 def futuredd_class(meta: dict[str, Any]):
-    """``FutureDD``, or ``StudyFutureDD`` for an agent whose config turns a study mechanism on."""
+    """``FutureDD``, ``TwoStageFutureDD`` for an agent whose config has the two-stage planner's fields, or
+    ``StudyFutureDD`` for one whose config turns a study mechanism on."""
     from futuredd_agent import FutureDD
     from futuredd_agent.config import STUDY_DEFAULTS
+    from futuredd_agent.experimental.two_stage_planner import TWO_STAGE_FIELDS, TwoStageFutureDD
 
     config = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+    if TWO_STAGE_FIELDS & set(config):
+        return TwoStageFutureDD
     if any(name in config and config[name] != value for name, value in STUDY_DEFAULTS.items()):
         from futuredd_agent.experimental import StudyFutureDD
 

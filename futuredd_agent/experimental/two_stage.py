@@ -239,6 +239,16 @@ class MixturePrior(nn.Module):
         comp = (-0.5 * ((z[..., None, :] - mu) * torch.exp(-log_std)) ** 2 - log_std - 0.5 * LOG_2PI).sum(-1)
         return torch.logsumexp(log_w + comp, dim=-1)
 
+    def sample_from_noise(self, x: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """(N, n, latent_dim): one draw per (N, n, 1 + latent_dim) of standard normal ``noise``, so that a
+        planner's draws follow its own noise stream: the first channel picks the component (through the normal
+        CDF, a uniform), the others are that component's Gaussian noise."""
+        log_w, mu, log_std = self(x)
+        uniform = torch.special.ndtr(noise[..., 0]).contiguous()
+        k = torch.searchsorted(log_w.exp().cumsum(-1), uniform).clamp_max(self.components - 1)  # (N, n)
+        index = k[..., None].expand(-1, -1, self.latent_dim)
+        return mu.gather(1, index) + log_std.gather(1, index).exp() * noise[..., 1:]
+
     def sample(self, x: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """(N, n, latent_dim): ``n`` draws per row of ``x``."""
         log_w, mu, log_std = self(x)
@@ -295,10 +305,11 @@ def _optimize(module: nn.Module, loss_fn, sampler: WindowSampler, steps: int, se
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     params = [p for p in module.parameters() if p.requires_grad]
+    device = next(module.parameters()).device
     optimizer = torch.optim.Adam(params, lr=config.learning_rate)
     history, window = [], []
     for step in _steps(steps, progress, desc):
-        loss, logs = loss_fn(sampler.sample(config.batch_size, rng))
+        loss, logs = loss_fn(sampler.sample(config.batch_size, rng, device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(params, config.grad_clip)
