@@ -52,7 +52,7 @@ class OfflineLearner:
         ``set_logger`` gave (a resumed run whose ``log_dir`` holds the earlier log logs into
         ``log_dir/resumed_at_<step>``). ``dataset`` is what the algorithm's ``_learning_data`` takes.
         """
-        total = step_count(total_steps, total_timesteps)
+        total = total_steps_asked(total_steps, total_timesteps)
         every = self.default_checkpoint_every if checkpoint_every is None else checkpoint_every
         interval = self.default_log_interval if log_interval is None else log_interval
         for name, value in (("checkpoint_every", every), ("log_interval", interval)):
@@ -195,7 +195,7 @@ def _is_count(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
-def step_count(total_steps, total_timesteps) -> int:
+def total_steps_asked(total_steps, total_timesteps) -> int:
     """``learn``'s step count under either name (SB3's is ``total_timesteps``), an int >= 0."""
     if total_timesteps is None and total_steps is None:
         raise TypeError("learn needs the number of gradient steps: total_timesteps (or total_steps)")
