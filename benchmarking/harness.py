@@ -77,15 +77,8 @@ def resolve_ref_scores(ref_scores, env_id: str) -> tuple[float, float] | None:
     return float(pair[0]), float(pair[1])
 
 
-def evaluate(agent_or_model, env_id: str, n_episodes: int = 10, seed: int = 0, *, n_envs: int | None = None,
-             ref_scores=None, deterministic: bool = True, max_episode_steps: int | None = None,
-             progress: bool | ProgressFn = False, env_kwargs: dict | None = None) -> EvaluationResult:
-    """Play ``n_episodes`` episodes of ``env_id`` with ``agent_or_model.predict``.
-
-    ``predict`` gets SB3's recurrent arguments (``state``, ``episode_start``), so
-    stateful planners such as FutureDD keep a history per env. ``n_envs``
-    defaults to ``min(n_episodes, 10)``, DD's evaluation setting.
-    """
+def _check_arguments(agent_or_model, n_episodes: int, n_envs: int | None) -> int:
+    """``n_envs``, defaulted to ``min(n_episodes, 10)``, once the arguments are known to be playable."""
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be at least 1; got {n_episodes}")
     if not callable(getattr(agent_or_model, "predict", None)):
@@ -94,7 +87,12 @@ def evaluate(agent_or_model, env_id: str, n_episodes: int = 10, seed: int = 0, *
     n_envs = min(n_episodes, 10) if n_envs is None else n_envs
     if not 1 <= n_envs <= n_episodes:
         raise ValueError(f"n_envs must be between 1 and n_episodes ({n_episodes}); got {n_envs}")
-    refs = resolve_ref_scores(ref_scores, env_id)
+    return n_envs
+
+
+def _make_envs(agent_or_model, env_id: str, n_envs: int, max_episode_steps: int | None,
+               env_kwargs: dict | None) -> gym.vector.VectorEnv:
+    """The vector env, without autoreset, once its mask is known to be the one the model acts on."""
     kwargs = dict(env_kwargs or {})
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
@@ -106,38 +104,65 @@ def evaluate(agent_or_model, env_id: str, n_episodes: int = 10, seed: int = 0, *
     except ValueError:
         envs.close()
         raise
+    return envs
+
+
+def _play(agent_or_model, envs: gym.vector.VectorEnv, n_episodes: int, seed: int, deterministic: bool,
+          episode_ended: Callable[[int], None]) -> tuple[np.ndarray, np.ndarray]:
+    """The return and length of each of ``n_episodes`` episodes, episode ``i`` reset with seed ``seed + i`` in
+    whichever sub-env is free; ``episode_ended(done)`` is called as each one ends."""
+    n_envs = envs.num_envs
+    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
+    episode = np.arange(n_envs)  # the episode each sub-env plays; -1 once it has none left
+    next_episode, done = n_envs, 0
+    obs, _ = envs.reset(seed=[seed + int(i) for i in episode])
+    state, starts = None, np.ones(n_envs, dtype=bool)
+    running_return, running_length = np.zeros(n_envs), np.zeros(n_envs, dtype=np.int64)
+    while done < n_episodes:
+        actions, state = agent_or_model.predict(obs, state=state, episode_start=starts, deterministic=deterministic)
+        obs, rewards, terminations, truncations, _ = envs.step(actions)
+        running_return += rewards
+        running_length += 1
+        ended = terminations | truncations
+        starts = ended.copy()
+        if not ended.any():
+            continue
+        reset_seeds: list[int | None] = [None] * n_envs
+        for i in np.flatnonzero(ended):
+            if episode[i] >= 0:
+                returns[episode[i]], lengths[episode[i]] = running_return[i], running_length[i]
+                done += 1
+                episode_ended(done)
+            episode[i] = next_episode if next_episode < n_episodes else -1
+            next_episode += episode[i] >= 0
+            reset_seeds[i] = seed + int(episode[i]) if episode[i] >= 0 else None
+            running_return[i], running_length[i] = 0.0, 0
+        obs, _ = envs.reset(seed=reset_seeds, options={"reset_mask": ended})
+    return returns, lengths
+
+
+def evaluate(agent_or_model, env_id: str, n_episodes: int = 10, seed: int = 0, *, n_envs: int | None = None,
+             ref_scores=None, deterministic: bool = True, max_episode_steps: int | None = None,
+             progress: bool | ProgressFn = False, env_kwargs: dict | None = None) -> EvaluationResult:
+    """Play ``n_episodes`` episodes of ``env_id`` with ``agent_or_model.predict``.
+
+    ``predict`` gets SB3's recurrent arguments (``state``, ``episode_start``), so
+    stateful planners such as FutureDD keep a history per env. ``n_envs``
+    defaults to ``min(n_episodes, 10)``, DD's evaluation setting.
+    """
+    n_envs = _check_arguments(agent_or_model, n_episodes, n_envs)
+    refs = resolve_ref_scores(ref_scores, env_id)
+    envs = _make_envs(agent_or_model, env_id, n_envs, max_episode_steps, env_kwargs)
     report = progress if callable(progress) else None
     bar = tqdm(total=n_episodes, desc=f"evaluate {env_id}", unit="ep", disable=progress is not True)
-    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
+
+    def episode_ended(done: int) -> None:
+        bar.update(1)
+        if report:
+            report(done, n_episodes)
+
     with closing(envs), closing(bar):
-        episode = np.arange(n_envs)  # the episode each sub-env plays; -1 once it has none left
-        next_episode, done = n_envs, 0
-        obs, _ = envs.reset(seed=[seed + int(i) for i in episode])
-        state, starts = None, np.ones(n_envs, dtype=bool)
-        running_return, running_length = np.zeros(n_envs), np.zeros(n_envs, dtype=np.int64)
-        while done < n_episodes:
-            actions, state = agent_or_model.predict(obs, state=state, episode_start=starts,
-                                                    deterministic=deterministic)
-            obs, rewards, terminations, truncations, _ = envs.step(actions)
-            running_return += rewards
-            running_length += 1
-            ended = terminations | truncations
-            starts = ended.copy()
-            if not ended.any():
-                continue
-            reset_seeds: list[int | None] = [None] * n_envs
-            for i in np.flatnonzero(ended):
-                if episode[i] >= 0:
-                    returns[episode[i]], lengths[episode[i]] = running_return[i], running_length[i]
-                    done += 1
-                    bar.update(1)
-                    if report:
-                        report(done, n_episodes)
-                episode[i] = next_episode if next_episode < n_episodes else -1
-                next_episode += episode[i] >= 0
-                reset_seeds[i] = seed + int(episode[i]) if episode[i] >= 0 else None
-                running_return[i], running_length[i] = 0.0, 0
-            obs, _ = envs.reset(seed=reset_seeds, options={"reset_mask": ended})
+        returns, lengths = _play(agent_or_model, envs, n_episodes, seed, deterministic, episode_ended)
     normalized = None if refs is None else [100.0 * (r - refs[0]) / (refs[1] - refs[0]) for r in returns]
     return EvaluationResult(env_id=env_id, seed=seed, returns=[float(r) for r in returns],
                             lengths=[int(n) for n in lengths], normalized=normalized, ref_scores=refs, n_envs=n_envs)

@@ -82,6 +82,119 @@ def probed_noise_levels(diffusion_steps: int) -> list[int]:
     return sorted({diffusion_steps // 4, diffusion_steps // 2, diffusion_steps - 1})
 
 
+class _Noise:
+    """Standard normal draws from one generator on the CPU, so that a seed gives the same noise on every device."""
+
+    def __init__(self, seed: int, device: torch.device):
+        self.generator = torch.Generator().manual_seed(seed)
+        self.device = device
+        self.plan_start: torch.Tensor | None = None
+
+    def __call__(self, shape) -> torch.Tensor:
+        return torch.randn(shape, generator=self.generator).to(self.device)
+
+    def same_for_every_plan(self) -> None:
+        """Called before each plan: the first marks where the stream stands, each later one goes back there, so
+        every plan draws the first one's noise and their differences are the history z's alone."""
+        if self.plan_start is not None:
+            self.generator.set_state(self.plan_start)
+        else:
+            self.plan_start = self.generator.get_state()
+
+
+def _states(model, cfg, batch: dict[str, torch.Tensor], noise: _Noise) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The windows' rows as the denoiser meets them in training, with a sample of the encoder's q where the agent
+    has a latent; and the encoder's mean (None without a latent)."""
+    if not cfg.uses_latent:
+        return batch["obs"], None
+    mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
+    return torch.cat([batch["obs"], mu_q + log_std_q.exp() * noise(mu_q.shape)], dim=-1), mu_q
+
+
+def _denoiser_errors(model, cfg, batch: dict[str, torch.Tensor], states: torch.Tensor,
+                     noise: _Noise) -> tuple[dict[str, float], dict[str, list[float]]]:
+    """The eps error on the planned rows' observation channels at each probed noise level: the mean, and per
+    channel."""
+    valid = batch["row_valid"]
+    b, h, obs_dim, device = states.shape[0], states.shape[1], model.obs_dim, states.device
+    history_rows = (torch.arange(h, device=device) < cfg.history).expand(b, h)
+    planned_rows = (~history_rows & valid)[..., None].expand(-1, -1, obs_dim)
+    obs_eps, obs_eps_per_dim = {}, {}
+    for k in probed_noise_levels(cfg.diffusion_steps):
+        steps = torch.full((b,), k, device=device)
+        eps_true = noise(states.shape)
+        x_k = torch.where(model.inpainted(history_rows), states, model.diffusion.q_sample(states, steps, eps_true))
+        eps = model.unet(x_k * valid[..., None], steps, batch["returns"], torch.ones(b, device=device))
+        per_dim = ((eps - eps_true)[..., :obs_dim] ** 2)[planned_rows].reshape(-1, obs_dim).mean(0)
+        obs_eps[str(k)], obs_eps_per_dim[str(k)] = float(per_dim.mean()), per_dim.tolist()
+    return obs_eps, obs_eps_per_dim
+
+
+class _PlanScorer:
+    """One plan per window from its history rows, scored against the data's next observation and action on the
+    windows that have both."""
+
+    def __init__(self, agent, batch: dict[str, torch.Tensor], noise: _Noise):
+        self.agent, self.model, self.noise = agent, agent.ema, noise
+        self.obs, self.c = batch["obs"], agent.config.history
+        c = self.c
+        self.history, self.target = self.obs[:, :c], float(agent.target_return)
+        self.has_action = batch["action_valid"][:, c - 1] & batch["row_valid"][:, c]
+        self.data_action = batch["actions"][:, c - 1]
+        self.lengths = torch.full((self.obs.shape[0],), c, device=self.obs.device)
+
+    def action_mse(self, actions: torch.Tensor) -> float:
+        return float(((actions - self.data_action) ** 2).mean(-1)[self.has_action].mean())
+
+    def errors(self, history_z: torch.Tensor | None) -> tuple[float, float, torch.Tensor]:
+        """The plan's next-observation and action errors, and the plan, with ``history_z`` on the history rows."""
+        self.noise.same_for_every_plan()
+        rows = self.history if history_z is None else torch.cat([self.history, history_z], dim=-1)
+        actions, x0 = self.model.plan(rows, self.lengths, self.target, self.agent.guidance_weight, self.noise,
+                                      DDPM(self.agent.config.diffusion_steps))
+        next_obs_mse = ((x0[:, self.c, :self.model.obs_dim] - self.obs[:, self.c]) ** 2).mean(-1)[self.has_action]
+        return float(next_obs_mse.mean()), self.action_mse(actions), x0
+
+    def action_mse_with_true_dim(self, x0: torch.Tensor) -> list[float]:
+        """The action error with each planned dim of the next row in turn set to the data's."""
+        errors = []
+        for d in range(self.model.obs_dim):
+            fixed = x0.clone()
+            fixed[:, self.c, d] = self.obs[:, self.c, d]
+            errors.append(self.action_mse(self.model.plan_actions(fixed, self.lengths)))
+        return errors
+
+
+def _planned_latent(model, cfg, batch: dict[str, torch.Tensor], target: float, noise: _Noise) -> torch.Tensor:
+    """The z that planning in-paints on the history rows: the prior's (given each row's true past where the prior
+    reads one), with the first row's z on the rows that copy it, as ``predict`` repeats it."""
+    obs, c = batch["obs"], cfg.history
+    b, obs_dim = obs.shape[0], model.obs_dim
+    past = model.window_past(batch) if hasattr(model, "window_past") else None
+    past = None if past is None else past[:, :c].reshape(b * c, model.planning_past, obs_dim)
+    planned_z = model.planning_latent(obs[:, :c].reshape(b * c, obs_dim), target, noise,
+                                      sample=cfg.plan_latent == "sample", past=past).reshape(b, c, -1)
+    return first_row_on_padding(planned_z, batch["row_padding"][:, :c])
+
+
+def _inverse_on_data_mse(model, states: torch.Tensor, scorer: _PlanScorer) -> float:
+    """The inverse dynamics' action error on the data's own current and next rows."""
+    c, b = scorer.c, states.shape[0]
+    real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)
+    on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool, device=states.device))[:, 0]
+    return float(((on_data - scorer.data_action) ** 2).mean(-1)[scorer.has_action].mean())
+
+
+def _encoder_z_plans(model, batch: dict[str, torch.Tensor], mu_q: torch.Tensor,
+                     scorer: _PlanScorer) -> dict[str, dict[str, float]]:
+    """The plans' errors with the encoder's mean on the history rows: the oracle's, and from what planning knows."""
+    c = scorer.c
+    past_mu = first_row_on_padding(model.encode(known_when_planning(batch, c, FUTURE_OFFSET))[0],
+                                   batch["row_padding"])
+    return {name: dict(zip(("next_obs_mse", "action_mse"), scorer.errors(z[:, :c])[:2], strict=True))
+            for name, z in (("plan_with_encoder_z", mu_q), ("plan_with_past_encoder_z", past_mu))}
+
+
 @torch.no_grad()
 def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, mask=None) -> dict[str, Any]:
     """How well the planning (EMA) networks denoise and plan on ``n_windows`` training windows; for DD too.
@@ -108,75 +221,22 @@ def planning_diagnostics(agent, dataset, n_windows: int = 256, seed: int = 0, ma
     model, cfg = agent.ema, agent.config
     batch = agent.window_sampler(agent.masked_episodes(dataset, mask)).sample(
         n_windows, np.random.default_rng(seed), agent.device)
-    obs, valid = batch["obs"], batch["row_valid"]
-    b, h, c, obs_dim, device = obs.shape[0], obs.shape[1], cfg.history, model.obs_dim, obs.device
-    g = torch.Generator().manual_seed(seed)
-
-    def draw(shape):  # on the CPU's generator, so that a seed gives the same noise on every device
-        return torch.randn(shape, generator=g).to(device)
-
-    history_rows = (torch.arange(h, device=device) < c).expand(b, h)
-    states = obs
-    if cfg.uses_latent:
-        mu_q, log_std_q = (first_row_on_padding(v, batch["row_padding"]) for v in model.encode(batch))
-        states = torch.cat([obs, mu_q + log_std_q.exp() * draw(mu_q.shape)], dim=-1)
-    planned_rows = (~history_rows & valid)[..., None].expand(-1, -1, obs_dim)
-    obs_eps, obs_eps_per_dim = {}, {}
-    for k in probed_noise_levels(cfg.diffusion_steps):
-        steps = torch.full((b,), k, device=device)
-        noise = draw(states.shape)
-        x_k = torch.where(model.inpainted(history_rows), states, model.diffusion.q_sample(states, steps, noise))
-        eps = model.unet(x_k * valid[..., None], steps, batch["returns"], torch.ones(b, device=device))
-        per_dim = ((eps - noise)[..., :obs_dim] ** 2)[planned_rows].reshape(-1, obs_dim).mean(0)
-        obs_eps[str(k)], obs_eps_per_dim[str(k)] = float(per_dim.mean()), per_dim.tolist()
-    history, target = obs[:, :c], float(agent.target_return)
-    has_action = batch["action_valid"][:, c - 1] & valid[:, c]
-    data_action = batch["actions"][:, c - 1]
-
-    lengths = torch.full((b,), c, device=device)
-
-    def action_mse(actions: torch.Tensor) -> float:
-        return float(((actions - data_action) ** 2).mean(-1)[has_action].mean())
-
-    plan_noise: list[torch.Tensor] = []
-
-    def plan_errors(history_z: torch.Tensor | None) -> tuple[float, float, torch.Tensor]:
-        if plan_noise:  # every plan draws the first one's noise: their differences are the history z's alone
-            g.set_state(plan_noise[0])
-        else:
-            plan_noise.append(g.get_state())
-        rows = history if history_z is None else torch.cat([history, history_z], dim=-1)
-        actions, x0 = model.plan(rows, lengths, target, agent.guidance_weight, draw, DDPM(cfg.diffusion_steps))
-        return float(((x0[:, c, :obs_dim] - obs[:, c]) ** 2).mean(-1)[has_action].mean()), action_mse(actions), x0
-
-    def with_true_dim(x0: torch.Tensor, d: int) -> torch.Tensor:
-        x0 = x0.clone()
-        x0[:, c, d] = obs[:, c, d]
-        return x0
-
-    planned_z = None
-    if cfg.uses_latent:
-        past = model.window_past(batch) if hasattr(model, "window_past") else None
-        past = None if past is None else past[:, :c].reshape(b * c, model.planning_past, obs_dim)
-        planned_z = model.planning_latent(obs[:, :c].reshape(b * c, obs_dim), target, draw,
-                                 sample=cfg.plan_latent == "sample", past=past).reshape(b, c, -1)
-        planned_z = first_row_on_padding(planned_z, batch["row_padding"][:, :c])  # one z, as predict repeats it
-    next_obs_mse, plan_action_mse, x0 = plan_errors(planned_z)
-    real_pair = torch.stack([states[:, c - 1], states[:, c]], dim=1)
-    on_data = model.inverse_actions(real_pair, torch.ones(b, 2, dtype=torch.bool, device=device))[:, 0]
+    noise = _Noise(seed, batch["obs"].device)
+    states, mu_q = _states(model, cfg, batch, noise)
+    obs_eps, obs_eps_per_dim = _denoiser_errors(model, cfg, batch, states, noise)
+    scorer = _PlanScorer(agent, batch, noise)
+    planned_z = _planned_latent(model, cfg, batch, scorer.target, noise) if cfg.uses_latent else None
+    next_obs_mse, plan_action_mse, x0 = scorer.errors(planned_z)
+    inverse_on_data_mse = _inverse_on_data_mse(model, states, scorer)
     result = {
         "obs_eps_mse": obs_eps,
         "obs_eps_mse_per_dim": obs_eps_per_dim,
         "plan_next_obs_mse": next_obs_mse,
         "plan_action_mse": plan_action_mse,
-        "plan_action_mse_with_true_dim": [action_mse(model.plan_actions(with_true_dim(x0, d), lengths))
-                                          for d in range(obs_dim)],
-        "inverse_on_data_mse": float(((on_data - data_action) ** 2).mean(-1)[has_action].mean()),
+        "plan_action_mse_with_true_dim": scorer.action_mse_with_true_dim(x0),
+        "inverse_on_data_mse": inverse_on_data_mse,
         "n_windows": n_windows,
     }
     if cfg.uses_latent and getattr(cfg, "inpaints_latent", cfg.uses_latent):
-        past_mu = first_row_on_padding(model.encode(known_when_planning(batch, c, FUTURE_OFFSET))[0],
-                                       batch["row_padding"])
-        for name, z in (("plan_with_encoder_z", mu_q), ("plan_with_past_encoder_z", past_mu)):
-            result[name] = dict(zip(("next_obs_mse", "action_mse"), plan_errors(z[:, :c])[:2], strict=True))
+        result.update(_encoder_z_plans(model, batch, mu_q, scorer))
     return result
