@@ -5,7 +5,7 @@ import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless machines: no display for dm_control to probe
 # Tests never read the user's datasets (~/.minari, or a MINARI_DATASETS_PATH of theirs): Minari's root is a fresh
-# folder for the session (one per xdist worker), inherited by subprocesses; tests that write datasets use their own.
+# folder for the test run (one per xdist worker), inherited by subprocesses; tests that write datasets use their own.
 _MINARI_ROOT = tempfile.mkdtemp(prefix="futuredd-tests-minari-")
 os.environ["MINARI_DATASETS_PATH"] = _MINARI_ROOT
 atexit.register(shutil.rmtree, _MINARI_ROOT, ignore_errors=True)

@@ -373,8 +373,9 @@ RECORDED_PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "stable-baselines3
 
 
 def machine(torch_threads: int) -> dict[str, Any]:
-    """Where a run ran. ``cpu_capability`` (torch's SIMD level, AVX2 or AVX512) is recorded because the same packages
-    have collected other datasets on an AVX2 CPU than on AVX512 ones, for a cause not yet known."""
+    """Where a run ran. ``cpu_capability`` (torch's SIMD level, ``torch.backends.cpu.get_cpu_capability()``) is
+    recorded because the same packages have collected other datasets on CPUs of different SIMD levels, for a cause
+    not yet known."""
     import torch
 
     return {"host": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
@@ -383,8 +384,8 @@ def machine(torch_threads: int) -> dict[str, Any]:
 
 
 def boot_id() -> str | None:
-    """This boot's id (Linux), so that a sweep prices runs by this machine's own: containers and cloud machines
-    can share one host name. None where the kernel does not give one."""
+    """This boot's id (Linux), so that a sweep prices runs by those of the machine it runs on: containers and cloud
+    machines can share one host name. None where the kernel does not give one."""
     try:
         return Path("/proc/sys/kernel/random/boot_id").read_text().strip() or None
     except OSError:

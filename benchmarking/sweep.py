@@ -195,7 +195,7 @@ def expected_seconds(spec: RunSpec, records: list[dict], now: float | None = Non
     """What a run of ``spec`` will take: the longest total wall time among finished runs of its method and steps,
     on any task and dataset (evaluation differs by dataset). Among runs that counted every attempt
     (``wall_time_s.attempts``; older records of resumed runs hold only their last), those of this boot
-    (``machine.boot_id``; ``boot``, by default this machine's) price it where there are any, else those that
+    (``machine.boot_id``; ``boot``, by default the running machine's) price it where there are any, else those that
     finished within RECENT_HOURS, times SAFETY; else every such run, as they are; None without one."""
     alike = [r for r in records if "wall_time_s" in r and r["spec"]["method"] == spec.method
              and r["spec"]["steps"] == spec.steps]

@@ -43,7 +43,7 @@ def catalog() -> list[CatalogRow]:
 
 
 def format_markdown(rows: list[CatalogRow]) -> str:
-    """One line per base task, for the README."""
+    """One line per base task: the table of docs/envs.md (``python -m pomdp_envs --markdown``)."""
     by_task: dict[str, dict[str, CatalogRow]] = {}
     for row in rows:
         by_task.setdefault(row.task, {})[row.mask] = row

@@ -44,7 +44,7 @@ def has_display(environ: MutableMapping[str, str] = os.environ) -> bool:
 
 
 def headless_backend() -> str | None:
-    """The first of ``HEADLESS_BACKENDS`` whose library loads on this machine, or None."""
+    """The first of ``HEADLESS_BACKENDS`` whose library loads here, or None."""
     for backend, library in HEADLESS_BACKENDS:
         if _library_loads(library):
             return backend

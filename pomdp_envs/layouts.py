@@ -66,7 +66,7 @@ class ObservationLayout:
         ``qvel``. That is x and z for the planar walkers (Hopper, Walker2d,
         HalfCheetah) and x and y for Ant, Humanoid and Swimmer. Tasks whose root
         has a single linear dof (the cart-poles, Reacher, Finger) lose their
-        first two velocity dims instead; see the README.
+        first two velocity dims instead; see docs/envs.md, "Masks".
         """
         return tuple(sorted({*self.velocity[:2], *self.root_velocity_copies}))
 

@@ -1,4 +1,4 @@
-"""FutureDD's speed on this machine, as ratios measured in one run.
+"""FutureDD's speed on the machine it runs on, as ratios measured in one run.
 
     python scripts/bench_agent.py                      # both presets
     python scripts/bench_agent.py --presets cpu --out runs/bench/agent.json
@@ -162,7 +162,7 @@ def _print(result: dict) -> None:
 
 
 def markdown(results: list[dict]) -> str:
-    """The README's two tables: training (with the ratios) and planning (env-actions/s against DDPM-K)."""
+    """Two markdown tables: training (with the ratios) and planning (env-actions/s against DDPM-K)."""
     lines = ["| preset | batch, H | FutureDD steps/s | DD steps/s | FutureDD / DD | encoder fwd+bwd: banded / per-row "
              "(batch) | peak memory |", "|---|---|---|---|---|---|---|"]
     for r in results:

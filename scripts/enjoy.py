@@ -13,7 +13,7 @@ it ends. Torch runs on --threads threads (default 1: these models plan fastest
 on one, and more threads than free cores slow planning by orders of magnitude
 on a busy machine). --video writes one MP4 per episode
 through Gymnasium's RecordVideo (needs moviepy, in the benchmark extra, and an
-OpenGL backend: see the README's headless rendering note).
+OpenGL backend: see docs/install.md, "Rendering without a display").
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ checkpoints that datasets are collected from.
     python scripts/train_behavior.py train --task Hopper --total-steps 1000000
     python scripts/train_behavior.py train --task Hopper --total-steps 1000000 --resume
     python scripts/train_behavior.py export --task Hopper
-    python scripts/train_behavior.py table      # the shipped checkpoints, as the README's table
+    python scripts/train_behavior.py table      # the shipped checkpoints: docs/datasets.md's table
     python scripts/train_behavior.py merge --task Hopper --rerun runs/behavior_fine   # denser early checkpoints
     python scripts/train_behavior.py export --task Hopper --out runs/behavior_dense --run-name dense1k \\
         --replay-every 5000   # a retrain that cannot be merged: shipped beside the earlier run

@@ -69,7 +69,7 @@ CONFIGS: dict[str, tuple[str, str]] = {
     "dd_invhist": ("dd", "inverse_history=3"),
     "fdd_obs_noinvz_invhist_b001": ("futuredd", "latent_inpaint=obs,inverse_latent=false,inverse_history=3,"
                                                 "beta=0.01"),
-    # Behaviour cloning at the same gradient steps and episodes: the floor on medium-expert.
+    # Behaviour cloning at the same gradient steps and episodes: the study's floor on medium-expert.
     "bc": ("bc", ""),
 }
 BASELINE = "dd"

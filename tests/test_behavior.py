@@ -40,7 +40,8 @@ def test_training_state_round_trip_and_resume_without_the_buffer(tmp_path):
 
 
 def test_shipped_manifest_is_consistent_and_tabled():
-    """Every shipped checkpoint exists, its normalized score follows D4RL's constants, and the README table shows it."""
+    """Every shipped checkpoint exists, its normalized score follows D4RL's constants, and docs/datasets.md's table
+    shows it."""
     from offline_data.checkpoints import SHIPPED_DIR, markdown_table, shipped_manifest
     from offline_data.references import normalized_score
 

@@ -116,7 +116,7 @@ def test_a_run_is_priced_by_this_machines_recent_runs_that_counted_every_attempt
     assert sweep.expected_seconds(spec, old, boot="this-boot") == 3000.0  # nothing recent: every run, as it is
     recent = old + [record(1000.0, 2), record(800.0, 1), record(5000.0, 1, method="futuredd")]
     assert sweep.expected_seconds(spec, recent, boot="this-boot") == pytest.approx(sweep.SAFETY * 1000.0)
-    # A session that starts within RECENT_HOURS of a slower machine's runs prices by its own boot's once it has one.
+    # A machine that starts within RECENT_HOURS of a slower machine's runs prices by its own boot's once it has one.
     mine = recent + [record(400.0, 0.5, boot="this-boot"), record(450.0, 0.2, attempts=False, boot="this-boot")]
     assert sweep.expected_seconds(spec, mine, boot="this-boot") == pytest.approx(sweep.SAFETY * 400.0)
     assert sweep.expected_seconds(spec, mine, boot="another-boot") == pytest.approx(sweep.SAFETY * 1000.0)
@@ -139,7 +139,8 @@ def test_finish_time_reads_a_clock_time_within_12_hours_and_an_iso_time_as_given
 
 
 def test_finish_time_counts_the_hours_a_change_from_summer_time_adds(monkeypatch):
-    """Berlin leaves summer time at 03:00 on 2030-10-27: from midnight, 11:45 is 12.75 hours ahead, not 11.75."""
+    """Berlin leaves summer time at 03:00 on the last Sunday of October: from that midnight, 11:45 is 12.75 hours
+    ahead, not 11.75."""
     import argparse
     from datetime import datetime
 

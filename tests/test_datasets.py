@@ -206,8 +206,8 @@ def test_timeouts_are_truncations_and_budget_holds():
 
 @pytest.mark.parametrize("num_envs", [1, 4, 16])
 def test_fixed_length_episodes_fill_exactly_a_budget_of_whole_episodes(num_envs):
-    """HalfCheetah's episodes all run to the time limit: 16 sub-envs used to start 16 of them on a 10-episode
-    budget, 60% over. Now no more episodes start than the steps left can hold."""
+    """Episodes that all run to the time limit (as HalfCheetah's do) fill a budget of whole episodes exactly: no more
+    episodes start than the steps left can hold, so 16 sub-envs do not start 16 of them on a 10-episode budget."""
     envs = make_vector_env("Pendulum-v1", num_envs, max_episode_steps=20)
     episodes = collect_episodes(envs, RandomPolicy(envs.single_action_space, 0), 200, episode_seeds(0), False)
     envs.close()

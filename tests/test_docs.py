@@ -101,15 +101,3 @@ def test_license_citation_and_changelog():
     dates = re.findall(r"^## (\d{4}-\d\d-\d\d)$", (REPO / "CHANGELOG.md").read_text(), re.M)
     assert dates and dates == sorted(dates, reverse=True), "CHANGELOG.md: dated sections, newest first"
 
-
-#: Pages kept elsewhere, not yet free of dated history: each is left out until it is.
-HISTORY_EXEMPT = {"figure2.md", "studies.md"}
-
-
-@pytest.mark.parametrize("page", sorted(p.name for p in DOCS.glob("*.md") if p.name not in HISTORY_EXEMPT))
-def test_a_docs_page_holds_no_development_history(page):
-    from test_readme import HISTORY
-
-    text = (DOCS / page).read_text()
-    found = {what: re.findall(rf".*{pattern}.*", text) for what, pattern in HISTORY.items()}
-    assert not any(found.values()), f"docs/{page}: {({k: v for k, v in found.items() if v})}"

@@ -1,4 +1,4 @@
-"""The Figure-2 grid: what issue 12's sweep runs, and that the committed results are runs of it."""
+"""The Figure-2 grid: what the sweep runs, and that the committed results are runs of it."""
 
 import json
 from collections import Counter

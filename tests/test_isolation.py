@@ -1,4 +1,4 @@
-"""The test session is isolated from the user's machine."""
+"""A test run is isolated from the user's machine."""
 
 import tempfile
 from pathlib import Path

@@ -38,7 +38,7 @@ def test_offline_mask_equals_the_masked_env_on_real_rollouts(task, make):
 #: Contact and force readings: they respond to a velocity through the contacts (a sliding foot's friction)
 #: but do not restate it, so D2 keeps them; only these kept groups may move when the root's velocity does.
 FORCE_GROUPS = {"cfrc_ext", "qfrc_constraint", "touch", "force_torque", "imu"}
-#: The README's tasks whose root has a single linear dof or none: D2 drops their first two velocity dims.
+#: The tasks (docs/envs.md) whose root has a single linear dof or none: D2 drops their first two velocity dims.
 NO_PLANAR_ROOT = {"InvertedPendulum", "InvertedDoublePendulum", "cartpole-swingup", "reacher-easy", "finger-spin"}
 
 
@@ -145,12 +145,12 @@ def test_d2_drops_exactly_the_root_linear_velocities_and_no_kept_dim_restates_th
 
 
 DM_TASKS = [t for t, b in pomdp_envs.BASE_TASKS.items() if b.family == DM_CONTROL]
-#: dm_control keys that are neither positions nor velocities: kept by F and D2 only (the README's Masks section).
+#: dm_control keys that are neither positions nor velocities: kept by F and D2 only (docs/envs.md, "Masks").
 SENSOR_KEYS = {"touch", "force_torque", "imu", "egocentric_state.act"}
 
 
 def _readme_task_table() -> dict[str, tuple[int, int, int]]:
-    """(dims, kept by P, kept by V) of each base task, as the README's table of ids states them."""
+    """(dims, kept by P, kept by V) of each base task, as docs/envs.md's table of ids states them."""
     rows = {}
     for line in (Path(__file__).resolve().parent.parent / "docs" / "envs.md").read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]

@@ -1,4 +1,5 @@
-"""The composition of a real, small medium-replay dataset (README "Datasets", "medium-replay is an approximation").
+"""The composition of a real, small medium-replay dataset (docs/datasets.md, "`medium-replay` is an
+approximation").
 
 One Hopper medium-replay dataset of a few thousand steps is collected and written by ``build_datasets``, as
 ``scripts/collect_datasets.py`` does, and every check reads what Minari stored: the episodes' actions and
@@ -27,12 +28,12 @@ VERSION = 0
 STEPS = 4200  # Hopper's 8 parts: 300 random steps, 300 for the first checkpoint, 600 for each of the 6 others
 NUM_ENVS = 2  # few sub-envs, so that the whole-episode overshoot of each part stays small
 SEED = 3
-WARMUP = 10_000  # README: "the first learning_starts (10k) training steps were uniform random actions"
+WARMUP = 10_000  # docs/datasets.md: "the first 10k steps (SAC's random warm-up) are uniform random actions"
 pytestmark = pytest.mark.skipif(TASK not in shipped_manifest(), reason="no shipped Hopper checkpoints")
 
 
 def expected_parts() -> list[dict]:
-    """README: the random warm-up, then each checkpoint up to medium for the env steps it was trained for
+    """docs/datasets.md: the random warm-up, then each checkpoint up to medium for the env steps it was trained for
     since the previous one (the first since the warm-up), as shares of the medium checkpoint's steps. A checkpoint
     saved during the warm-up was trained for no steps since it, so it plays no part."""
     manifest = task_selection(TASK, VERSION)

@@ -47,7 +47,7 @@ def test_the_best_seed_is_shipped_with_inference_weights_only_and_plays(tiny_hop
     assert enjoy.main([str(shipped), "--max-steps", "3"]) == 0
     assert "return" in capsys.readouterr().out
 
-    # A later session has lost the agents folder: the shipped export of the same run is kept.
+    # The agents folder is lost (a scratch folder, gone with its machine): the shipped export of the same run is kept.
     shutil.rmtree(agents)
     weights = (shipped / "weights.safetensors").read_bytes()
     assert export_pretrained.export(list(records.values()), agents, out, ["medium"], ["dd"],

@@ -38,11 +38,9 @@ for _id, _spec in gymnasium.envs.registry.items():  # tiny size: short episodes
     if _id.startswith("pomdp_envs/"):
         _spec.max_episode_steps = {TINY_EPISODE_STEPS}
 """
-#: The scripts the README's index lists; the others in scripts/ are studies' scripts, on their way to studies/.
+#: The scripts the README's index lists: every script of scripts/ (the studies' scripts are in studies/).
 INDEXED = ("quickstart", "collect_datasets", "train_behavior", "benchmark", "figure2_sweep", "compare_runs", "enjoy",
            "export_pretrained", "bench_agent", "gpu_check")
-STUDY_SCRIPTS = {"adopt_runs", "bench_collect", "diagnose_data", "diagnose_latent", "diagnostics_table",
-                 "latent_study", "refit_prior", "replan", "sampler_quality", "tune_guidance", "unet_capacity"}
 
 
 def blocks(language: str) -> list[str]:
@@ -191,7 +189,7 @@ def test_the_index_of_scripts_lists_each_script_once_and_only_scripts_that_exist
     assert tuple(listed) == INDEXED
     for name in listed:
         assert (REPO / "scripts" / f"{name}.py").is_file(), name
-    unlisted = {p.stem for p in (REPO / "scripts").glob("*.py")} - set(listed) - STUDY_SCRIPTS
+    unlisted = {p.stem for p in (REPO / "scripts").glob("*.py")} - set(listed)
     assert not unlisted, f"scripts/ holds scripts the README's index does not list: {sorted(unlisted)}"
 
 
@@ -207,18 +205,3 @@ def test_the_figure2_table_is_the_d2_rows_that_the_report_renders():
     assert shown == expected, ("README's Figure-2 table differs from the D2 rows of results/figure2: render them with "
                                "`python scripts/benchmark.py --out results/figure2 --report-only` and paste them")
 
-
-# ------------------------------------------------------------------------------------------------ no history
-HISTORY = {
-    "a date": r"\b20\d\d-\d\d-\d\d\b",
-    "an issue number": r"\b[Ii]ssue\s*#?\d+",
-    "a session": r"\b[Ss]essions?\b",
-    "a machine or CPU model": r"\b(EPYC|Xeon|Ryzen|AVX\d*|Intel|AMD)\b",
-    "who did what": r"\b(review helper|the team|this machine|our machine)\b",
-}
-
-
-@pytest.mark.parametrize("what", HISTORY)
-def test_the_readme_holds_no_development_history(what):
-    found = re.findall(rf".*{HISTORY[what]}.*", README)
-    assert not found, f"README.md names {what}: {found}"

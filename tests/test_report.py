@@ -118,7 +118,7 @@ def test_the_latent_table_shows_each_latent_cells_mean_kl_where_runs_recorded_on
 
     records = [with_kl(_record("futuredd", "medium", 0, 10.0), 0.03),
                with_kl(_record("futuredd", "medium", 1, 9.0), 0.05),
-               _record("futuredd", "medium", 2, 8.0),  # before 2026-12-19: no train_losses, not counted
+               _record("futuredd", "medium", 2, 8.0),  # a run recorded before train_losses existed: not counted
                with_kl(_record("futuredd_wor", "medium-expert", 0, 5.0), 2.5), _record("dd", "medium", 0, 12.0),
                {**_record("bc", "medium", 0, 11.0), "train_losses": {}}]
     lines = latent_table(records).splitlines()
