@@ -364,24 +364,23 @@ def _mask_label(label: str, mask: str, full: str) -> str:
 HATCHES = ("///", "xxx", "...", "\\\\\\", "+++")
 
 
-def score_axes(records: list[dict], ax, partial: str = "D2", full: str = "F",
-               colors: dict[str, tuple] | None = None):
-    """Draw the scores of ``records`` on ``ax``: a group per dataset (the online methods' row its own group, last,
-    past a dotted line), in each a bar per method under the main mask (``partial`` where runs have it), its mean
-    over seeds, with the method's runs under another mask (``full``: DD on the full state) as a hatched bar right
-    beside it, and every seed's score as a dot over its bar. A method draws bars only where it has runs. The bars
-    of a method under a mask are one ``BarContainer`` labelled as the legend shows it, their seeds one scatter
-    whose gid is ``seeds:<column>:<mask>``. Returns ``ax``."""
+def _score_groups(records: list[dict], partial: str, full: str):
+    """The table's rows, columns and cells, a run of each row, the masks (``partial`` first, then ``full``, then
+    the others) and each dataset's rows by mask, in the table's row order."""
     rows, columns, cells = score_cells(records)
     if not rows:
         raise ValueError("no results to plot")
     specs = _row_specs(records)
-    colors = colors or method_colors(columns)
     masks = sorted({spec.mask for spec in specs.values()}, key=lambda m: (m != partial, m != full, m))
-    hatches = {mask: HATCHES[(i - 1) % len(HATCHES)] for i, mask in enumerate(masks) if i}
     groups: dict[str, dict[str, str]] = {}  # dataset -> mask -> row, in the table's row order
     for row in rows:
         groups.setdefault(specs[row].dataset, {})[specs[row].mask] = row
+    return rows, columns, cells, specs, masks, groups
+
+
+def _score_bars(groups: dict[str, dict[str, str]], columns: list[str], masks: list[str], cells: dict):
+    """Each (method, mask)'s bars: their x (a slot per method and mask with runs, within its dataset's group),
+    their means and their seeds' scores; and the bars' width."""
     slots = {dataset: [(column, mask) for column in columns for mask in masks
                        if cells.get((by_mask.get(mask), column))] for dataset, by_mask in groups.items()}
     width = 0.8 / max(len(s) for s in slots.values())
@@ -393,6 +392,13 @@ def score_axes(records: list[dict], ax, partial: str = "D2", full: str = "F",
             xs.append(x + (j - (len(group) - 1) / 2) * width)
             means.append(float(np.mean(scores)))
             seeds.append(scores)
+    return bars, width
+
+
+def _draw_score_bars(ax, bars: dict, width: float, columns: list[str], masks: list[str], colors: dict[str, tuple],
+                     full: str) -> None:
+    """The bars, solid under the main mask and hatched under the others, each with its seeds as dots."""
+    hatches = {mask: HATCHES[(i - 1) % len(HATCHES)] for i, mask in enumerate(masks) if i}
     for column, mask in sorted(bars, key=lambda key: (columns.index(key[0]), masks.index(key[1]))):
         xs, means, seeds = bars[(column, mask)]
         color = colors[column]
@@ -404,6 +410,12 @@ def score_axes(records: list[dict], ax, partial: str = "D2", full: str = "F",
         dot_x = np.concatenate([x + _seed_offsets(len(s), width) for x, s in zip(xs, seeds, strict=True)])
         ax.scatter(dot_x, np.concatenate(seeds), s=14, color="black", alpha=0.75, linewidths=0, zorder=3,
                    gid=f"seeds:{column}:{mask}")
+
+
+def _score_tick_labels(groups: dict[str, dict[str, str]], rows: list[str],
+                       specs: dict[str, RunSpec]) -> tuple[list[str], list[int]]:
+    """A label per dataset group (its kind, the task where there are several, the version where a task's datasets
+    have several) and the groups of online rows."""
     several_tasks = len({spec.task for spec in specs.values()}) > 1
     labels, online = [], []
     for x, dataset in enumerate(groups):
@@ -415,11 +427,17 @@ def score_axes(records: list[dict], ax, partial: str = "D2", full: str = "F",
         labels.append(f"{spec.task}\n{kind}" if several_tasks else kind)
         if spec.kind == ONLINE:
             online.append(x)
+    return labels, online
+
+
+def _score_frame(ax, n_groups: int, labels: list[str], online: list[int], specs: dict[str, RunSpec],
+                 masks: list[str]) -> None:
+    """The dotted line before the online group, the ticks, the axis labels, the grid and the legend."""
     for x in online:
         if x:
             ax.axvline(x - 0.5, color="0.6", linestyle=":", linewidth=1)
-    ax.set_xticks(range(len(groups)), labels)
-    ax.set_xlim(-0.5, len(groups) - 0.5)
+    ax.set_xticks(range(n_groups), labels)
+    ax.set_xlim(-0.5, n_groups - 0.5)
     versions = {spec.dataset_version for spec in specs.values() if spec.kind != ONLINE}
     ax.set_xlabel("dataset" + (f" (version {versions.pop()})" if len(versions) == 1 and min(versions) else ""))
     ax.set_ylabel("normalized score (D4RL, ×100)")
@@ -433,6 +451,22 @@ def score_axes(records: list[dict], ax, partial: str = "D2", full: str = "F",
     names.append("a seed (bar: the seeds' mean)")
     ax.legend(handles, names, title=f"under mask {masks[0]}", fontsize="small", title_fontsize="small",
               loc="upper left", bbox_to_anchor=(1.01, 1), frameon=False)
+
+
+def score_axes(records: list[dict], ax, partial: str = "D2", full: str = "F",
+               colors: dict[str, tuple] | None = None):
+    """Draw the scores of ``records`` on ``ax``: a group per dataset (the online methods' row its own group, last,
+    past a dotted line), in each a bar per method under the main mask (``partial`` where runs have it), its mean
+    over seeds, with the method's runs under another mask (``full``: DD on the full state) as a hatched bar right
+    beside it, and every seed's score as a dot over its bar. A method draws bars only where it has runs. The bars
+    of a method under a mask are one ``BarContainer`` labelled as the legend shows it, their seeds one scatter
+    whose gid is ``seeds:<column>:<mask>``. Returns ``ax``."""
+    rows, columns, cells, specs, masks, groups = _score_groups(records, partial, full)
+    colors = colors or method_colors(columns)
+    bars, width = _score_bars(groups, columns, masks, cells)
+    _draw_score_bars(ax, bars, width, columns, masks, colors, full)
+    labels, online = _score_tick_labels(groups, rows, specs)
+    _score_frame(ax, len(groups), labels, online, specs, masks)
     return ax
 
 
@@ -463,17 +497,11 @@ def gap_share(scores: list[float], reference_scores: list[float], gap: float) ->
     return share, welch_p(scores, reference_scores, "greater" if share >= 0 else "less")
 
 
-def gap_axes(records: list[dict], ax_gap, ax_share, partial: str = "D2", full: str = "F", reference: str = "dd",
-             colors: dict[str, tuple] | None = None) -> list[str]:
-    """Draw the POMDP gap table's content on two axes that share x, a slot per dataset with ``reference`` on both
-    masks: on ``ax_gap`` the gap (``measure_gap``; ±1 standard error of the difference of the two means, from the
-    seeds; solid where measured), on ``ax_share`` each offline method's share of it (``gap_share``) where it is
-    measured, pale where its p is not below ``SIGNIFICANCE``. A method's share bars are one ``BarContainer``
-    labelled with the method. Returns the datasets, in the order drawn; raises ValueError where none has
-    ``reference`` under both masks."""
+def _gap_datasets(records: list[dict], partial: str, full: str, reference: str):
+    """The table's columns and cells, a run of each row, each offline dataset's rows by mask, ``reference``'s
+    scores (full, partial) by dataset, and the datasets that have both; ValueError where none has."""
     rows, columns, cells = score_cells(records)
     specs = _row_specs(records)
-    colors = colors or method_colors(columns)
     by_dataset: dict[str, dict[str, str]] = {}
     for row in rows:
         if specs[row].kind != ONLINE:
@@ -483,33 +511,43 @@ def gap_axes(records: list[dict], ax_gap, ax_share, partial: str = "D2", full: s
     datasets = [dataset for dataset, (f, p) in pairs.items() if f and p]
     if not datasets:
         raise ValueError(f"no dataset has {METHODS[reference].label} results under both {full} and {partial}")
-    others = [m for m in columns if m != reference and METHODS[column_method(m)].offline]
-    shares: dict[str, tuple[list[float], list[float], list[bool]]] = {m: ([], [], []) for m in others}
-    ref = METHODS[reference].label
-    width = 0.8 / max(len(others), 1)
-    for x, dataset in enumerate(datasets):
-        full_scores, partial_scores = pairs[dataset]
-        gap, p, measured = measure_gap(full_scores, partial_scores)
-        spread = (np.sqrt(np.var(full_scores, ddof=1) / len(full_scores)
-                          + np.var(partial_scores, ddof=1) / len(partial_scores))
-                  if min(len(full_scores), len(partial_scores)) > 1 else None)
-        ax_gap.bar(x, gap, 0.5, yerr=spread, capsize=4, color="0.3" if measured else "white", edgecolor="0.3",
-                   linewidth=1.2, zorder=2, label=dataset)
-        ax_gap.annotate(f"p {format_p(p)}", (x, max(gap, 0) + (spread or 0)), xytext=(0, 3),
-                        textcoords="offset points", ha="center", va="bottom", fontsize="x-small")
-        present = [m for m in others if cells.get((by_dataset[dataset][partial], m))]
-        if not measured or not present:
-            ax_share.text(x, 0.5, "no measured gap" if not measured else "no other method", rotation=90,
-                          ha="center", va="center", color="0.45", fontsize="small",
-                          bbox={"facecolor": "white", "edgecolor": "none", "pad": 1},
-                          transform=ax_share.get_xaxis_transform())
-            continue
-        for j, m in enumerate(present):
-            share, share_p = gap_share(cells[(by_dataset[dataset][partial], m)], partial_scores, gap)
-            xs, values, sure = shares[m]
-            xs.append(x + (j - (len(present) - 1) / 2) * width)
-            values.append(share)
-            sure.append(share_p is not None and share_p < SIGNIFICANCE)
+    return columns, cells, specs, by_dataset, pairs, datasets
+
+
+def _draw_gap(ax_gap, x: int, dataset: str, full_scores: list[float], partial_scores: list[float]):
+    """The dataset's gap bar, with ±1 standard error from the seeds and its p over it; returns ``measure_gap``'s
+    gap and whether it is measured."""
+    gap, p, measured = measure_gap(full_scores, partial_scores)
+    spread = (np.sqrt(np.var(full_scores, ddof=1) / len(full_scores)
+                      + np.var(partial_scores, ddof=1) / len(partial_scores))
+              if min(len(full_scores), len(partial_scores)) > 1 else None)
+    ax_gap.bar(x, gap, 0.5, yerr=spread, capsize=4, color="0.3" if measured else "white", edgecolor="0.3",
+               linewidth=1.2, zorder=2, label=dataset)
+    ax_gap.annotate(f"p {format_p(p)}", (x, max(gap, 0) + (spread or 0)), xytext=(0, 3),
+                    textcoords="offset points", ha="center", va="bottom", fontsize="x-small")
+    return gap, measured
+
+
+def _add_shares(ax_share, x: int, gap: float, measured: bool, present: list[str], method_scores: dict,
+                partial_scores: list[float], width: float, shares: dict) -> None:
+    """Adds each present method's share of the dataset's gap to ``shares`` (x, share, whether its p is below
+    ``SIGNIFICANCE``), or says on ``ax_share`` why the dataset has none."""
+    if not measured or not present:
+        ax_share.text(x, 0.5, "no measured gap" if not measured else "no other method", rotation=90,
+                      ha="center", va="center", color="0.45", fontsize="small",
+                      bbox={"facecolor": "white", "edgecolor": "none", "pad": 1},
+                      transform=ax_share.get_xaxis_transform())
+        return
+    for j, m in enumerate(present):
+        share, share_p = gap_share(method_scores[m], partial_scores, gap)
+        xs, values, sure = shares[m]
+        xs.append(x + (j - (len(present) - 1) / 2) * width)
+        values.append(share)
+        sure.append(share_p is not None and share_p < SIGNIFICANCE)
+
+
+def _draw_shares(ax_share, shares: dict, width: float, colors: dict[str, tuple]) -> None:
+    """A method's share bars, pale where its p is not below ``SIGNIFICANCE``, each with its percentage."""
     for m, (xs, values, sure) in shares.items():
         if not xs:
             continue
@@ -520,6 +558,12 @@ def gap_axes(records: list[dict], ax_gap, ax_share, partial: str = "D2", full: s
             ax_share.annotate(f"{value:.0f}%", (bar.get_x() + bar.get_width() / 2, value),
                               xytext=(0, 2 if value >= 0 else -2), textcoords="offset points", ha="center",
                               va="bottom" if value >= 0 else "top", fontsize="xx-small")
+
+
+def _gap_frame(ax_gap, ax_share, datasets: list[str], specs: dict[str, RunSpec], by_dataset: dict,
+               partial: str) -> None:
+    """Both axes' zero line, grid and dotted lines between tasks; the datasets' ticks, and over them each task's
+    name (with its datasets' version where they share one)."""
     tasks = [specs[by_dataset[d][partial]].task for d in datasets]
     versions = {task: {specs[by_dataset[d][partial]].dataset_version for d, t in zip(datasets, tasks, strict=True)
                        if t == task} for task in tasks}
@@ -544,6 +588,10 @@ def gap_axes(records: list[dict], ax_gap, ax_share, partial: str = "D2", full: s
         header = task + (f" (datasets v{version})" if version else "")
         ax_gap.text((xs[0] + xs[-1]) / 2, 1.02, header, ha="center", va="bottom", fontweight="bold",
                     transform=ax_gap.get_xaxis_transform())
+
+
+def _gap_legends(ax_gap, ax_share, ref: str, partial: str, full: str) -> None:
+    """Both axes' y labels and legends."""
     ax_gap.set_ylabel(f"gap: {ref} on {full} − on {partial}\n(normalized points)")
     ax_share.set_ylabel(f"share of the gap closed\nunder {partial} (%)")
     from matplotlib.patches import Patch
@@ -558,6 +606,31 @@ def gap_axes(records: list[dict], ax_gap, ax_share, partial: str = "D2", full: s
     names += [f"pale: seeds cannot tell it from {ref} (p ≥ {SIGNIFICANCE})"]
     ax_share.legend(handles, names, fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1), frameon=False,
                     title="dashed line: closes the whole gap", title_fontsize="small")
+
+
+def gap_axes(records: list[dict], ax_gap, ax_share, partial: str = "D2", full: str = "F", reference: str = "dd",
+             colors: dict[str, tuple] | None = None) -> list[str]:
+    """Draw the POMDP gap table's content on two axes that share x, a slot per dataset with ``reference`` on both
+    masks: on ``ax_gap`` the gap (``measure_gap``; ±1 standard error of the difference of the two means, from the
+    seeds; solid where measured), on ``ax_share`` each offline method's share of it (``gap_share``) where it is
+    measured, pale where its p is not below ``SIGNIFICANCE``. A method's share bars are one ``BarContainer``
+    labelled with the method. Returns the datasets, in the order drawn; raises ValueError where none has
+    ``reference`` under both masks."""
+    columns, cells, specs, by_dataset, pairs, datasets = _gap_datasets(records, partial, full, reference)
+    colors = colors or method_colors(columns)
+    others = [m for m in columns if m != reference and METHODS[column_method(m)].offline]
+    shares: dict[str, tuple[list[float], list[float], list[bool]]] = {m: ([], [], []) for m in others}
+    width = 0.8 / max(len(others), 1)
+    for x, dataset in enumerate(datasets):
+        full_scores, partial_scores = pairs[dataset]
+        gap, measured = _draw_gap(ax_gap, x, dataset, full_scores, partial_scores)
+        row = by_dataset[dataset][partial]
+        present = [m for m in others if cells.get((row, m))]
+        _add_shares(ax_share, x, gap, measured, present, {m: cells[(row, m)] for m in present}, partial_scores,
+                    width, shares)
+    _draw_shares(ax_share, shares, width, colors)
+    _gap_frame(ax_gap, ax_share, datasets, specs, by_dataset, partial)
+    _gap_legends(ax_gap, ax_share, METHODS[reference].label, partial, full)
     return datasets
 
 
