@@ -106,7 +106,7 @@ def test_a_sweep_killed_mid_training_and_rerun_resumes_and_scores_as_one_that_ra
     script, (td3bc, dd) = _specs(argv)
     checkpoint = dd.checkpoint_path(out)
     log = tmp_path / "sweep.log"
-    with open(log, "w") as sink:  # a session of its own: the kill takes the sweep, its manager and its worker
+    with open(log, "w") as sink:  # its own process group: killing it takes the sweep, its manager and its worker
         job = subprocess.Popen([sys.executable, str(HERE / "benchmark_job.py"), *argv], cwd=REPO_ROOT,
                                env={**os.environ, "PYTHONPATH": str(REPO_ROOT)}, stdout=sink, stderr=sink,
                                start_new_session=True)
