@@ -1,4 +1,4 @@
-"""``python -m futuredd_agent``: every field where one preset departs from another, as the README's markdown
+"""``python -m futuredd_agent``: every field where one preset departs from another, as docs/agent.md's markdown
 table (by default how ``cpu`` departs from the paper's)."""
 
 import argparse

@@ -261,7 +261,7 @@ def preset_differences(preset: str = "cpu", reference: str = "paper") -> list[tu
 
 
 def preset_differences_table(preset: str = "cpu", reference: str = "paper") -> str:
-    """``preset_differences`` as the README's markdown table."""
+    """``preset_differences`` as the markdown table of docs/agent.md."""
     lines = [f"| field | {reference} | {preset} |", "|---|---|---|"]
     lines += [f"| `{name}` | {theirs} | {ours} |" for name, theirs, ours in preset_differences(preset, reference)]
     return "\n".join(lines)

@@ -137,7 +137,7 @@ def update_shipped_manifest(task: str, chosen: dict, run: str | None = None, kee
 
 
 def markdown_table(manifest: dict | None = None) -> str:
-    """The README's table of the shipped checkpoints, from the manifest (the one source of these numbers)."""
+    """The table of the shipped checkpoints (docs/datasets.md), from the manifest (the one source of these numbers)."""
     from offline_data.references import reference_scores
 
     manifest = shipped_manifest() if manifest is None else manifest

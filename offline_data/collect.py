@@ -1,6 +1,6 @@
 """Collect D4RL-style datasets from the shipped behaviour checkpoints.
 
-Kinds (D4RL's recipe; README, "Datasets"):
+Kinds (D4RL's recipe; docs/datasets.md):
 
 - ``random``: uniform actions;
 - ``medium`` / ``expert``: the shipped checkpoint's deterministic (mean) action;

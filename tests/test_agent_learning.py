@@ -5,7 +5,7 @@ The short CI run learns from rollouts of the first shipped behaviour checkpoint
 (20k SAC steps; its episodes return about 213 and last about 100 steps), which
 later training never changes. Measured here: over these 5 seeds and a 100-step
 limit the random policy returned 28 and FutureDD-cpu after 600 steps 193 (216.8
-under the preset of 2026-12-18). Beating
+under an earlier cpu preset). Beating
 random is not enough: Hopper pays 1 a step for staying up, so the constant zero
 action returns 98 here (3x random is 84). The bar is 70% of the data's return
 (about 149), above the zero action and far below the agent.
@@ -101,7 +101,7 @@ def test_cpu_preset_learns_on_masked_hopper(variant):
     """The cpu preset for 4000 steps on 50k steps of the medium checkpoint's rollouts.
 
     The bar is what "learns" should mean: 5x random and half the data's return.
-    FutureDD does NOT meet it yet; Decision Diffuser does. Measured on 2026-12-13
+    FutureDD does NOT meet it yet; Decision Diffuser does. Measured under an earlier cpu preset,
     with medium = the 140k-step checkpoint (episodes returning 525), 10 episodes:
     random 22.5; FutureDD-cpu 104.5 +- 130.9 (some hop, some fall at once);
     DD-cpu 297.0 +- 3.1.
