@@ -740,3 +740,21 @@ def test_a_warm_start_shifts_the_last_plan_only_once_the_window_has_moved_on(epi
         _, state = agent.predict(obs + 0.01 * step, state=state, episode_start=[step == 0], sampler="warm",
                                  sampling_steps=2)
     assert seen == [[s] for s in shifts]
+
+
+def test_a_saved_config_with_a_retired_field_loads_at_its_old_value_and_names_where_it_went_otherwise(trained,
+                                                                                                       tmp_path):
+    from futuredd_agent.experimental import StudyFutureDD
+
+    for name, value, loads in (("grad_clip", 1.0, True), ("free_bits", 0.0, True), ("ddim_steps", 7, True),
+                               ("grad_clip", 0.5, False), ("free_bits", 0.5, False)):
+        trained.save(tmp_path / name)
+        meta = json.loads((tmp_path / name / AGENT_JSON).read_text())
+        meta["config"][name] = value
+        (tmp_path / name / AGENT_JSON).write_text(json.dumps(meta))
+        if loads:
+            assert FutureDD.load(tmp_path / name).config == trained.config
+        else:
+            with pytest.raises(ValueError, match="experimental|retired"):
+                FutureDD.load(tmp_path / name)
+    assert StudyFutureDD.load(tmp_path / "free_bits").config.free_bits == 0.5  # the study's agent takes it
