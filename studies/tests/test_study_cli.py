@@ -16,6 +16,7 @@ SCRIPTS = [
     ("studies/diagnose_data.py", [], "--flip-angle", "2.0"),
     ("studies/adopt_runs.py", [], "--adopt", "[]"),
     ("studies/refit_prior.py", [], "--steps", "3000"),
+    ("studies/two_stage_selection.py", [], "--samples", "[1, 32]"),
 ]
 
 
