@@ -94,7 +94,7 @@ def scores_by_row(results: Path, out: Path) -> tuple[dict[tuple, dict[int, dict[
     own and the study's; and each row's run N (its runs' ``select_samples``)."""
     rows: dict[tuple, dict[int, dict[int, float]]] = {}
     run_n: dict[tuple, int] = {}
-    specs = {}
+    row_and_seed: dict[str, tuple[tuple, int]] = {}  # run id -> (its row key, its seed)
     for record in load_results(results):
         if record["spec"]["method"] != METHOD:
             continue
@@ -102,13 +102,13 @@ def scores_by_row(results: Path, out: Path) -> tuple[dict[tuple, dict[int, dict[
         key, n = (spec.task, KIND_ORDER.get(spec.kind, len(KIND_ORDER)), spec.row), record["config"]["select_samples"]
         if run_n.setdefault(key, n) != n:
             raise ValueError(f"{results}: the {spec.row} runs plan with different select_samples ({run_n[key]}, {n})")
-        specs[spec.run_id] = key, spec.seed
+        row_and_seed[spec.run_id] = key, spec.seed
         rows.setdefault(key, {}).setdefault(n, {})[spec.seed] = float(record["scores"]["mean_normalized"])
     for path in sorted(out.rglob("select*.json")):
         record = json.loads(path.read_text())
-        if record["run_id"] not in specs:
+        if record["run_id"] not in row_and_seed:
             raise ValueError(f"{path} evaluates {record['run_id']}, which has no {METHOD} result under {results}")
-        key, seed = specs[record["run_id"]]
+        key, seed = row_and_seed[record["run_id"]]
         rows[key].setdefault(int(record["select_samples"]), {})[seed] = float(record["scores"]["mean_normalized"])
     return rows, run_n
 
